@@ -1,0 +1,401 @@
+"""Typed configuration tree for lpwm, with presets, strict parsing and a JSON round trip.
+
+Every component has one dataclass. Unknown keys and values of the wrong type are rejected with
+a message that names the full dotted key, so a misspelt option can never silently disable a
+feature (the reference's `ep_done_mask` bug).
+
+    cfg = get_preset("tiny")
+    cfg = apply_overrides(cfg, ["model.particles.patch_size=8", "train.steps=100"])
+    LpwmConfig.from_dict(json.loads(Path("config.json").read_text()))
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration key or value is invalid. The message names the dotted key."""
+
+
+@dataclass
+class ParticleConfig:
+    """DLPv3 particles (paper Sec. 3 and Appendix "Encoder"/"Decoder"; reference-spec 1.1-1.7).
+
+    Names follow the paper; the reference's keyword is given in brackets where it differs.
+    """
+
+    image_size: int = 64
+    channels: int = 3  # [cdim]
+    patch_size: int = 8  # P, keypoint-proposal patch side
+    n_particles: int = 64  # M = (H/P)^2 [n_kp_prior]
+    n_render: int = 16  # L, particles kept (DLP) / rendered (LPWM) [n_kp_enc]
+    anchor_s: float = 0.25  # glimpse side as a fraction of the image
+    feat_dim: int = 4  # d_obj [learned_feature_dim]
+    bg_feat_dim: int = 4  # d_bg [learned_bg_feature_dim]
+    obj_res_from_fc: int = 4
+    obj_ch_mult_prior: tuple[int, ...] = (1, 2)
+    obj_ch_mult: tuple[int, ...] = (1, 2, 2)
+    obj_base_ch: int = 32
+    obj_final_cnn_ch: int = 32
+    bg_res_from_fc: int = 8
+    bg_ch_mult: tuple[int, ...] = (1, 1, 2, 2)
+    bg_base_ch: int = 32
+    bg_final_cnn_ch: int = 32
+    mlp_hidden_dim: int = 256  # D_e
+    enc_layers: int = 1  # [pint_enc_layers]
+    enc_heads: int = 1  # [pint_enc_heads]
+    pad_mode: str = "zeros"
+    normalize_rgb: bool = False
+    scale_std: float = 0.3
+    offset_std: float = 0.2
+    obj_on_alpha: float = 0.01
+    obj_on_beta: float = 0.01
+    obj_on_min: float = 1e-4
+    obj_on_max: float = 100.0
+    n_views: int = 1
+    # "reference": one logit, geometric interpolation (a*b constant); "paper": two logits, linear.
+    transparency_param: str = "reference"
+    embed_init_std: float = 0.02
+
+    def validate(self, prefix: str) -> None:
+        _positive(self, prefix, ["image_size", "channels", "patch_size", "n_particles", "n_render",
+                                 "feat_dim", "bg_feat_dim", "mlp_hidden_dim", "n_views"])
+        if self.image_size % self.patch_size:
+            raise ConfigError(f"{prefix}.patch_size={self.patch_size} must divide "
+                              f"{prefix}.image_size={self.image_size}")
+        max_m = (self.image_size // self.patch_size) ** 2
+        if self.n_particles > max_m:
+            raise ConfigError(f"{prefix}.n_particles={self.n_particles} exceeds the number of "
+                              f"patches (image_size/patch_size)^2 = {max_m}")
+        if self.n_render > self.n_particles:
+            raise ConfigError(f"{prefix}.n_render={self.n_render} must be <= "
+                              f"{prefix}.n_particles={self.n_particles}")
+        if not 0.0 < self.anchor_s <= 1.0:
+            raise ConfigError(f"{prefix}.anchor_s={self.anchor_s} must be in (0, 1]")
+        _choice(self, prefix, "pad_mode", ["zeros", "replicate", "reflect", "circular"])
+        _choice(self, prefix, "transparency_param", ["reference", "paper"])
+
+    @property
+    def glimpse_size(self) -> int:
+        """S = round(anchor_s * (H - 1)) pixels, as the reference computes it."""
+        return int(round(self.anchor_s * (self.image_size - 1)))
+
+
+@dataclass
+class WorldConfig:
+    """LPWM context and dynamics modules (paper Sec. 4; reference-spec 1.8-1.9)."""
+
+    horizon: int = 4  # T [timestep_horizon]; a training clip has T+1 frames. 1 = single-image DLP
+    context_dim: int = 7  # d_c, per-particle latent action size
+    dim: int = 128  # D [pint_dim]
+    ctx_layers: int = 2
+    ctx_heads: int = 4
+    dyn_layers: int = 2
+    dyn_heads: int = 4
+    dropout: float = 0.1
+    # latent-action pooling: "none" = per particle (paper default), "mean"/"attn" = global ablation
+    ctx_pool: str = "none"
+    # "adaln" (reference) or "additive" positional embeddings (ablation)
+    pos_embed: str = "adaln"
+    predict_delta: bool = False
+    action_dim: int = 0  # 0 = no action conditioning
+    language_dim: int = 0  # 0 = no language conditioning
+    language_max_len: int = 32
+    goal_condition: bool = False
+
+    def validate(self, prefix: str) -> None:
+        _positive(self, prefix, ["horizon", "dim", "ctx_layers", "ctx_heads", "dyn_layers",
+                                 "dyn_heads", "language_max_len"])
+        if self.context_dim < 0 or self.action_dim < 0 or self.language_dim < 0:
+            raise ConfigError(f"{prefix}: context_dim, action_dim and language_dim must be >= 0")
+        for heads in ("ctx_heads", "dyn_heads"):
+            if self.dim % getattr(self, heads):
+                raise ConfigError(f"{prefix}.{heads}={getattr(self, heads)} must divide "
+                                  f"{prefix}.dim={self.dim}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"{prefix}.dropout={self.dropout} must be in [0, 1)")
+        _choice(self, prefix, "ctx_pool", ["none", "mean", "attn"])
+        _choice(self, prefix, "pos_embed", ["adaln", "additive"])
+
+
+@dataclass
+class ModelConfig:
+    """Which model and its components. `kind` is "lpwm" (particles) or "dvae" (patch baseline)."""
+
+    kind: str = "lpwm"
+    particles: ParticleConfig = field(default_factory=ParticleConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+    def validate(self, prefix: str) -> None:
+        _choice(self, prefix, "kind", ["lpwm", "dvae"])
+        self.particles.validate(prefix + ".particles")
+        self.world.validate(prefix + ".world")
+
+    @property
+    def is_dynamic(self) -> bool:
+        return self.world.horizon > 1
+
+
+@dataclass
+class LossConfig:
+    """ELBO weights (paper Appendix "Loss"; reference-spec 2). Defaults follow the reference."""
+
+    recon: str = "mse"  # "mse" or "vgg" (MSE + 0.1 * perceptual)
+    beta_rec: float = 1.0
+    beta_kl: float = 0.08
+    beta_dyn: float = 0.2  # dynamics KL and context KL
+    beta_obj: float = 0.08  # transparency regulariser (paper beta_reg)
+    kl_balance: float = 0.01  # weight of the static feature KL (paper beta_f)
+    beta_dyn_rec: float = 1.0
+    n_static_frames: int = 1
+    # "reference": (sum_m z_t)^2 ; "paper": sum_m z_t^2
+    obj_reg: str = "reference"
+    # The correct behaviour (mask padded frames) is on; False reproduces the reference's runs.
+    use_done_mask: bool = True
+    vgg_weights: str = ""  # local file for the perceptual trunk (recon="vgg")
+
+    def validate(self, prefix: str) -> None:
+        _choice(self, prefix, "recon", ["mse", "vgg"])
+        _choice(self, prefix, "obj_reg", ["reference", "paper"])
+        if self.n_static_frames < 1:
+            raise ConfigError(f"{prefix}.n_static_frames must be >= 1")
+
+
+@dataclass
+class DataConfig:
+    path: str = ""
+    batch_size: int = 4
+    num_workers: int = 0
+
+    def validate(self, prefix: str) -> None:
+        _positive(self, prefix, ["batch_size"])
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 1000
+    lr: float = 8e-5
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-6
+    weight_decay: float = 0.0
+    grad_accum: int = 1
+    warmup_steps: int = 0  # steps trained with the reference's warmup split (n_s = T-1)
+    log_every: int = 10
+    ckpt_every: int = 200
+    eval_every: int = 0
+    seed: int = 0
+    device: str = "auto"
+    bf16: bool = False
+    compile: bool = False
+    max_minutes: float = 0.0  # 0 = no time limit
+
+    def validate(self, prefix: str) -> None:
+        _positive(self, prefix, ["steps", "grad_accum", "log_every", "ckpt_every"])
+        if self.lr <= 0:
+            raise ConfigError(f"{prefix}.lr must be > 0")
+
+
+@dataclass
+class LpwmConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def validate(self) -> "LpwmConfig":
+        self.model.validate("model")
+        self.loss.validate("loss")
+        self.data.validate("data")
+        self.train.validate("train")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_jsonable(dataclasses.asdict(self))
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        text = json.dumps(self.to_dict(), indent=2, sort_keys=False)
+        if path is not None:
+            Path(path).write_text(text + "\n")
+        return text
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "LpwmConfig":
+        return _from_dict(cls, d, "").validate()
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> "LpwmConfig":
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ConfigError(f"{path}: cannot read a JSON config ({e})") from e
+        try:
+            return cls.from_dict(data)
+        except ConfigError as e:
+            raise ConfigError(f"{path}: {e}") from e
+
+
+# ---------------------------------------------------------------------------------------------
+# strict (de)serialisation
+
+
+def _to_jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_to_jsonable(v) for v in x]
+    return x
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {type(value).__name__}")
+        return _from_dict(tp, value, key + ".")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{key}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _from_dict(cls: Any, d: dict[str, Any], prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ConfigError(f"unknown key(s) {', '.join(prefix + u for u in unknown)}; "
+                          f"valid keys here: {', '.join(sorted(names))}")
+    kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in d.items()}
+    return cls(**kwargs)
+
+
+def apply_overrides(cfg: LpwmConfig, overrides: list[str]) -> LpwmConfig:
+    """Apply `dotted.key=value` overrides (values parsed as JSON, else as a plain string)."""
+    d = cfg.to_dict()
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected key=value")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = d
+        for i, p in enumerate(parts[:-1]):
+            if not isinstance(node.get(p), dict):
+                raise ConfigError(f"override {key!r}: {'.'.join(parts[:i + 1])} is not a section")
+            node = node[p]
+        if parts[-1] not in node:
+            raise ConfigError(f"override {key!r}: unknown key; valid keys here: "
+                              f"{', '.join(sorted(node))}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if isinstance(node[parts[-1]], float) and isinstance(value, int):
+            value = float(value)
+        node[parts[-1]] = value
+    return LpwmConfig.from_dict(d)
+
+
+def _positive(obj: Any, prefix: str, names: list[str]) -> None:
+    for n in names:
+        if getattr(obj, n) <= 0:
+            raise ConfigError(f"{prefix}.{n}={getattr(obj, n)} must be > 0")
+
+
+def _choice(obj: Any, prefix: str, name: str, options: list[str]) -> None:
+    if getattr(obj, name) not in options:
+        raise ConfigError(f"{prefix}.{name}={getattr(obj, name)!r}: expected one of {options}")
+
+
+# ---------------------------------------------------------------------------------------------
+# presets
+
+
+def _tiny() -> LpwmConfig:
+    """Trains on a laptop CPU in minutes: 64x64, M=64 proposals, L=8 rendered, D=64."""
+    p = ParticleConfig(image_size=64, patch_size=8, n_particles=64, n_render=8, anchor_s=0.25,
+                       feat_dim=4, bg_feat_dim=4, obj_base_ch=16, obj_final_cnn_ch=16,
+                       bg_base_ch=16, bg_final_cnn_ch=16, mlp_hidden_dim=64,
+                       obj_ch_mult=(1, 2, 2), obj_ch_mult_prior=(1, 2), bg_ch_mult=(1, 1, 2, 2))
+    w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2)
+    return LpwmConfig(model=ModelConfig(particles=p, world=w),
+                      loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08),
+                      data=DataConfig(batch_size=8),
+                      train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200))
+
+
+def _tiny_dlp() -> LpwmConfig:
+    cfg = _tiny()
+    cfg.model.world.horizon = 1
+    cfg.data.batch_size = 16
+    return cfg
+
+
+def _bench_small() -> LpwmConfig:
+    """The benchmark configuration of the performance issue (about 7.0M parameters)."""
+    p = ParticleConfig(image_size=64, patch_size=8, n_particles=64, n_render=16, anchor_s=0.25,
+                       feat_dim=4, bg_feat_dim=4, obj_res_from_fc=4, obj_ch_mult_prior=(1, 2),
+                       obj_ch_mult=(1, 2, 2), obj_base_ch=32, obj_final_cnn_ch=32,
+                       bg_res_from_fc=8, bg_ch_mult=(1, 1, 2, 2), bg_base_ch=32,
+                       bg_final_cnn_ch=32, mlp_hidden_dim=256, enc_layers=1, enc_heads=1)
+    w = WorldConfig(horizon=8, context_dim=7, dim=128, ctx_layers=2, ctx_heads=4, dyn_layers=2,
+                    dyn_heads=4, dropout=0.1)
+    return LpwmConfig(model=ModelConfig(particles=p, world=w),
+                      loss=LossConfig(recon="mse", beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08,
+                                      kl_balance=0.01),
+                      data=DataConfig(batch_size=4), train=TrainConfig(lr=8e-5))
+
+
+PRESETS: dict[str, typing.Callable[[], LpwmConfig]] = {
+    "tiny": _tiny,
+    "tiny-dlp": _tiny_dlp,
+    "bench-small": _bench_small,
+}
+
+
+def register_preset(name: str, factory: typing.Callable[[], LpwmConfig]) -> None:
+    PRESETS[name] = factory
+
+
+def get_preset(name: str) -> LpwmConfig:
+    """A fresh copy of a named preset (see `PRESETS`; paper datasets are added by
+    `lpwm.reference.configs`, named after the reference's config files, e.g. `obj3d128`)."""
+    _load_paper_presets()
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
+    return copy.deepcopy(PRESETS[name]().validate())
+
+
+def _load_paper_presets() -> None:
+    try:
+        from lpwm.reference import configs as _  # noqa: F401  (registers paper presets)
+    except ImportError:
+        pass

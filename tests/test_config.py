@@ -1,0 +1,35 @@
+import json
+
+import pytest
+
+from lpwm.config import ConfigError, LpwmConfig, apply_overrides, get_preset
+
+
+def test_presets_round_trip_json():
+    for name in ("tiny", "tiny-dlp", "bench-small"):
+        cfg = get_preset(name)
+        again = LpwmConfig.from_dict(json.loads(cfg.to_json()))
+        assert again == cfg
+
+
+def test_unknown_key_is_named():
+    d = get_preset("tiny").to_dict()
+    d["model"]["particles"]["patch_sise"] = 8
+    with pytest.raises(ConfigError, match="model.particles.patch_sise"):
+        LpwmConfig.from_dict(d)
+
+
+def test_bad_type_and_value_rejected():
+    d = get_preset("tiny").to_dict()
+    d["train"]["steps"] = "many"
+    with pytest.raises(ConfigError, match="train.steps"):
+        LpwmConfig.from_dict(d)
+    with pytest.raises(ConfigError, match="patch_size"):
+        apply_overrides(get_preset("tiny"), ["model.particles.patch_size=7"])
+
+
+def test_overrides_apply():
+    cfg = apply_overrides(get_preset("tiny"), ["train.lr=0.01", "model.world.horizon=6"])
+    assert cfg.train.lr == 0.01 and cfg.model.world.horizon == 6
+    with pytest.raises(ConfigError, match="unknown key"):
+        apply_overrides(cfg, ["train.nope=1"])
