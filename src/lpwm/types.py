@@ -34,6 +34,8 @@ class Batch:
     goal: uint8 [B, V, H, W, 3].
     done: bool [B, T], True at and after the last real frame of an episode (padding).
     valid: bool [B, T], False on padded frames.
+    states: float [B, T, N, S] ground-truth object states where the data carries them (e.g. the
+        generated balls' positions); evaluation only, never a model input.
     """
 
     frames: torch.Tensor
@@ -44,6 +46,7 @@ class Batch:
     goal: Optional[torch.Tensor] = None
     done: Optional[torch.Tensor] = None
     valid: Optional[torch.Tensor] = None
+    states: Optional[torch.Tensor] = None
 
     def to(self, device, non_blocking: bool = False) -> "Batch":
         return _map(self, lambda t: t.to(device, non_blocking=non_blocking))

@@ -165,18 +165,23 @@ def save_episode(path: str | os.PathLike, ep: Episode) -> None:
 
 
 def load_episode(path: str | os.PathLike, fields: Optional[Iterable[str]] = None) -> Episode:
-    """Read one episode file; `fields` limits which optional fields are decompressed.
+    """Read one episode file; `fields` limits which arrays are decompressed (frames included).
 
-    Raises DataError naming the file when it is missing, truncated, corrupt or malformed.
+    With `fields` not naming "frames", the returned frames are an empty uint8 [0, V, H, W, 3]
+    placeholder. Raises DataError naming the file when it is missing, truncated, corrupt or
+    malformed.
     """
     path = Path(path)
-    wanted = set(OPTIONAL_FIELDS if fields is None else fields) | {"frames"}
+    wanted = set(("frames",) + OPTIONAL_FIELDS if fields is None else fields)
     try:
         with np.load(path, allow_pickle=False) as z:
             names = set(z.files)
             if "frames" not in names:
                 raise DataError(f"{path}: no 'frames' array (keys: {sorted(names)})")
             arrays = {k: z[k] for k in names & (wanted | {"meta"})}
+            if "frames" not in arrays:
+                hdr = _npz_header(z, "frames")
+                arrays["frames"] = np.zeros((0, *hdr[1:]), dtype=np.uint8)
     except DataError:
         raise
     except FileNotFoundError:
@@ -191,6 +196,15 @@ def load_episode(path: str | os.PathLike, fields: Optional[Iterable[str]] = None
         raise DataError(f"{path}: meta: not valid JSON ({e})") from None
     instr = arrays.pop("instruction", None)
     return Episode(meta=meta, instruction=None if instr is None else str(instr), **arrays)
+
+
+def _npz_header(z, key: str) -> tuple:
+    """Shape of one array of an open npz without decompressing its data."""
+    with z.zip.open(key + ".npy") as f:
+        major, _ = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, _, _ = read(f)
+    return shape
 
 
 # --------------------------------------------------------------------------------------------
