@@ -1,0 +1,192 @@
+"""Dynamics module: p(z^{t+1} | z^{<=t}, z_c^{<=t}) (paper Sec. 4.1; reference-spec 1.9,
+reference `DLPDynamics` and `ParticleFeatureDecoderDyn`).
+
+Tokens per frame: M particle tokens (`ParticleTokenProjection`, "features" order) plus a shared
+particle embedding, and one background token plus a background embedding. Every token is
+conditioned (AdaLN) on its own latent action:
+
+    c = GELU(context_proj(z_c)) + pos_p_embeddings[token] (+ temporal embedding)
+
+and the causal spatio-temporal transformer turns frame t into the prior of frame t+1. Output
+parameterisation (all absolute, not deltas):
+
+- position  mu = patch centre + max_delta * tanh(raw), with its logvar;
+- scale     mu = raw + scale_anchor (a logit; the anchor is 0 in the reference models, the head's
+  bias carries logit(0.75 * anchor_s) at init), with its logvar;
+- transparency: one logit y, g = sigmoid(y), a = exp((1-g) ln r_min + g ln r_max),
+  b = exp(g ln r_min + (1-g) ln r_max);
+- depth, features, background: (mu, logvar).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lpwm.config import ParticleConfig, WorldConfig
+from lpwm.context import merge_views, split_views
+from lpwm.nn.layers import mlp2
+from lpwm.nn.tokens import ParticleTokenProjection, patch_origins
+from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
+
+
+@dataclass
+class DynamicsOut:
+    """Prior of frames 1..T from frames 0..T-1: particle fields [B, T, M, d], Beta parameters
+    transp_a, transp_b [B, T, M] (no trailing axis, as the reference), bg [B, T, d_bg]."""
+
+    pos_mu: torch.Tensor
+    pos_logvar: torch.Tensor
+    scale_mu: torch.Tensor
+    scale_logvar: torch.Tensor
+    depth_mu: torch.Tensor
+    depth_logvar: torch.Tensor
+    transp_a: torch.Tensor
+    transp_b: torch.Tensor
+    feat_mu: torch.Tensor
+    feat_logvar: torch.Tensor
+    bg_mu: torch.Tensor
+    bg_logvar: torch.Tensor
+
+    def last(self) -> "DynamicsOut":
+        """The prediction from the last input frame only (time axis kept, length 1)."""
+        return DynamicsOut(*(getattr(self, f)[:, -1:] for f in self.__dataclass_fields__))
+
+
+def beta_from_logit(y: torch.Tensor, log_min: float, log_max: float
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Tied Beta concentrations from one logit (reference-spec 1.4): a * b = r_min * r_max."""
+    g = torch.sigmoid(y)
+    a = ((1 - g) * log_min + g * log_max).exp()
+    gb = 1 - g
+    b = ((1 - gb) * log_min + gb * log_max).exp()
+    return a, b
+
+
+class DynamicsHeads(nn.Module):
+    """Output heads (reference `ParticleFeatureDecoderDyn`), each Linear -> GELU -> Linear.
+
+    fg: [..., M, D] -> position raw (2 mu + 2 logvar), scale (2 + 2), transparency logit (1),
+    depth (1 + 1), features (d_obj + d_obj); bg: [..., D] -> bg_backbone (Linear, GELU) ->
+    bg_features_head (d_bg + d_bg).
+    """
+
+    def __init__(self, dim: int, hidden: int, feat_dim: int, bg_feat_dim: int, anchor_s: float):
+        super().__init__()
+        self.offset_xy_head = mlp2(dim, hidden, 4)
+        self.scale_xy_head = mlp2(dim, hidden, 4)
+        self.obj_on_head = mlp2(dim, hidden, 1)
+        self.depth_head = mlp2(dim, hidden, 2)
+        self.features_head = mlp2(dim, hidden, 2 * feat_dim)
+        self.bg_backbone = nn.Sequential(nn.Linear(dim, hidden), nn.GELU())
+        self.bg_features_head = nn.Linear(hidden, 2 * bg_feat_dim)
+        with torch.no_grad():  # the reference's init: start at the prior's mean
+            for head, mu_bias, lv_bias in ((self.offset_xy_head, 0.0, math.log(0.1 ** 2)),
+                                           (self.scale_xy_head, _logit(0.75 * anchor_s + 1e-5),
+                                            math.log(0.2 ** 2))):
+                head[-1].weight.zero_()
+                head[-1].bias[:2].fill_(mu_bias)
+                head[-1].bias[2:].fill_(lv_bias)
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1 - p))
+
+
+class DynamicsModule(nn.Module):
+    """Particle dynamics prior (module docstring).
+
+    Built from `ParticleConfig` (M, d_obj, d_bg, views, patch geometry, r_min/r_max) and
+    `WorldConfig` (D = ``dim``, d_c, ``dyn_layers``/``dyn_heads``, block size = ``horizon``).
+    """
+
+    def __init__(self, particles: ParticleConfig, world: WorldConfig, max_delta: float = 1.0):
+        super().__init__()
+        d, m, v = world.dim, particles.n_particles, particles.n_views
+        std = particles.embed_init_std
+        self.n_particles, self.n_views, self.max_delta = m, v, max_delta
+        self.predict_delta = world.predict_delta
+        self.log_r_min = math.log(particles.obj_on_min)
+        self.log_r_max = math.log(particles.obj_on_max)
+        self.register_buffer("particles_anchor",
+                             patch_origins(particles.image_size, particles.patch_size)[None, :m],
+                             persistent=False)  # [1, M, 2]
+        self.register_buffer("scale_anchor", torch.tensor(0.0))
+        self.tokens = ParticleTokenProjection(particles.feat_dim, particles.bg_feat_dim, d, d,
+                                              depth=True, obj_on=True, origin=True,
+                                              order="features", mask_init_std=std)
+        self.particle_embedding = nn.Parameter(std * torch.randn(1, 1, d))
+        self.bg_embedding = nn.Parameter(std * torch.randn(1, d))
+        self.context_proj = nn.Linear(world.context_dim, d)
+        self.pos_p_embeddings = nn.Parameter(std * torch.randn(1, v * (m + 1), 1, d))
+        self.view_embeddings = nn.Parameter(std * torch.randn(1, v, 1, 1, d)) if v > 1 else None
+        self.transformer = SpatioTemporalTransformer(d, world.dyn_heads, world.dyn_layers,
+                                                     world.horizon, d, world.dropout,
+                                                     causal=True, init_std=std)
+        self.heads = DynamicsHeads(d, d, particles.feat_dim, particles.bg_feat_dim,
+                                   particles.anchor_s)
+
+    def inputs(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
+               depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, z_context: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Tokens and AdaLN condition, both [B, T, V*(M+1), D] (views merged; the temporal
+        embedding is added by the transformer). Shapes as in `forward`."""
+        fg = self.tokens(pos, scale, feat, transp=transp, depth=depth,
+                         origin=self.particles_anchor) + self.particle_embedding
+        bgt = self.tokens.project_bg(bg) + self.bg_embedding
+        x = torch.cat([fg, bgt.unsqueeze(-2)], dim=-2)  # [B*V, T, M+1, D]
+        c = F.gelu(self.context_proj(z_context))
+        if self.n_views > 1:
+            x = merge_views(x, self.n_views, self.view_embeddings.transpose(1, 2))
+            c = merge_views(c, self.n_views)
+        return x, c + self.pos_p_embeddings.transpose(1, 2)
+
+    def decode(self, h: torch.Tensor, pos: Optional[torch.Tensor] = None) -> DynamicsOut:
+        """Heads on transformer outputs h [B*V, T, M+1, D] (views split). ``pos`` (the input
+        positions [B*V, T, M, 2]) is needed only with ``predict_delta``."""
+        fg, bgt = h[:, :, :self.n_particles], h[:, :, self.n_particles]
+        hd = self.heads
+        pos_mu, pos_logvar = hd.offset_xy_head(fg).chunk(2, dim=-1)
+        pos_mu = self.particles_anchor + self.max_delta * torch.tanh(pos_mu)
+        if self.predict_delta:
+            pos_mu = pos + pos_mu
+        scale_mu, scale_logvar = hd.scale_xy_head(fg).chunk(2, dim=-1)
+        a, b = beta_from_logit(hd.obj_on_head(fg).squeeze(-1), self.log_r_min, self.log_r_max)
+        depth_mu, depth_logvar = hd.depth_head(fg).chunk(2, dim=-1)
+        feat_mu, feat_logvar = hd.features_head(fg).chunk(2, dim=-1)
+        bg_mu, bg_logvar = hd.bg_features_head(hd.bg_backbone(bgt)).chunk(2, dim=-1)
+        return DynamicsOut(pos_mu, pos_logvar, scale_mu + self.scale_anchor, scale_logvar,
+                           depth_mu, depth_logvar, a, b, feat_mu, feat_logvar, bg_mu, bg_logvar)
+
+    def forward(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
+                depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor,
+                z_context: torch.Tensor, cache: Optional[KVCache] = None) -> DynamicsOut:
+        """Teacher-forced prior: frames 0..T-1 in, predictions for frames 1..T out.
+
+        pos, scale: [B*V, T, M, 2]; transp, depth: [B*V, T, M, 1]; feat: [B*V, T, M, d_obj];
+        bg: [B*V, T, d_bg]; z_context: [B*V, T, M+1, d_c], index j = the latent action j -> j+1.
+        T <= horizon. cache: an empty `KVCache` to fill for `step`.
+        Returns `DynamicsOut` whose index j is the prior of frame j+1.
+        """
+        x, c = self.inputs(pos, scale, transp, depth, feat, bg, z_context)
+        h = self.transformer(x, c, cache)
+        if self.n_views > 1:
+            h = split_views(h, self.n_views)
+        return self.decode(h, pos)
+
+    def step(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
+             depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, z_context: torch.Tensor,
+             cache: KVCache) -> DynamicsOut:
+        """`forward` for one new frame ([B*V, 1, ...]) after the frames held in `cache`
+        (a `KVCache()` to start): the prior of the following frame, equal to the last index of
+        `forward` over all frames. When the window slides, rebuild the cache with
+        `forward(..., cache=KVCache())` on the new window (the temporal embedding is absolute)."""
+        x, c = self.inputs(pos, scale, transp, depth, feat, bg, z_context)
+        h = self.transformer.step(x, c, cache)
+        if self.n_views > 1:
+            h = split_views(h, self.n_views)
+        return self.decode(h, pos)
