@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from lpwm.data.format import DataError, load_episode, read_index, split_info
+from lpwm.data.format import DataError, load_episode, split_info
 from lpwm.types import Batch
 
 _SHORT_POLICIES = ("error", "skip", "pad")

@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import zipfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Optional
@@ -307,6 +308,7 @@ class DatasetWriter:
         self._dir.mkdir(parents=True, exist_ok=True)
         self._episodes: list[dict] = []
         self._sig: Optional[dict] = None
+        self._written: list[Path] = []
         self._closed = False
 
     def __len__(self) -> int:
@@ -329,6 +331,7 @@ class DatasetWriter:
                     raise DataError(f"{where}: {key} is {val} but earlier episodes of split {self.split!r} "
                                     f"have {self._sig[key]}")
         fname = f"ep_{i:06d}.npz"
+        self._written.append(self._dir / fname)
         save_episode(self._dir / fname, ep)
         self._episodes.append({"file": f"{self.split}/{fname}", "length": ep.length, "name": str(name)})
         return self._dir / fname
@@ -359,8 +362,10 @@ class DatasetWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             self.close()
-        else:  # leave the index as it was; the files written so far block a rerun without overwrite
+        else:  # leave the index as it was and remove what this writer wrote
             self._closed = True
+            for p in self._written:
+                p.unlink(missing_ok=True)
 
 
 def prepare_output(out_dir: str | os.PathLike, overwrite: bool) -> None:
@@ -390,14 +395,33 @@ def prepare_output(out_dir: str | os.PathLike, overwrite: bool) -> None:
         shutil.rmtree(cache)
 
 
+@contextmanager
+def building(out_dir: str | os.PathLike, overwrite: bool):
+    """Context for writing a whole dataset: `prepare_output` first; if the body fails, everything
+    it wrote (index.json and the indexed episode files) is removed, so a rerun starts clean."""
+    prepare_output(out_dir, overwrite)
+    try:
+        yield Path(out_dir)
+    except BaseException:
+        ip = Path(out_dir) / INDEX_FILE
+        if ip.exists():
+            try:
+                for info in read_index(out_dir)["splits"].values():
+                    for e in info["episodes"]:
+                        (Path(out_dir) / e["file"]).unlink(missing_ok=True)
+            finally:
+                ip.unlink(missing_ok=True)
+        raise
+
+
 def write_dataset(out_dir: str | os.PathLike, splits: dict[str, list[Episode]], overwrite: bool = False,
                   meta: Optional[dict] = None) -> Path:
     """Write in-memory episodes, ``{split: [Episode, ...]}``, as a dataset; returns out_dir."""
-    prepare_output(out_dir, overwrite)
-    for split, episodes in splits.items():
-        with DatasetWriter(out_dir, split, overwrite=overwrite, meta=meta) as w:
-            for ep in episodes:
-                w.add(ep)
+    with building(out_dir, overwrite):
+        for split, episodes in splits.items():
+            with DatasetWriter(out_dir, split, overwrite=overwrite, meta=meta) as w:
+                for ep in episodes:
+                    w.add(ep)
     return Path(out_dir)
 
 

@@ -195,14 +195,14 @@ def make_episode(rng: np.random.Generator, frames: int, image_size: int = 64, **
 
 
 def generate(out_dir, episodes: int, frames: int, image_size: int = 64, seed: int = 0,
-             split_fracs=(0.8, 0.1, 0.1), overwrite: bool = False, **options) -> dict:
+             split_fracs=(0.8, 0.1, 0.1), overwrite: bool = False, progress: bool = True, **options) -> dict:
     """Write a balls dataset to out_dir (train/val/test by split_fracs); returns a report with
     splits, frames, seconds and frames_per_s. Options: see DEFAULTS."""
     o = check_options(options, DEFAULTS, "balls")  # fail before anything is written
     name = "balls-stochastic" if o["stochastic"] else "balls"
     meta = {"generator": name, "seed": seed, "image_size": image_size, "frames": frames, "options": o}
     return write_generated(out_dir, lambda i, rng: make_episode(rng, frames, image_size, **o), episodes,
-                           seed, split_fracs, overwrite, desc=name, meta=meta)
+                           seed, split_fracs, overwrite, desc=name, meta=meta, progress=progress)
 
 
 def tiny_episodes(n: int = 4, frames: int = 12, image_size: int = 32, seed: int = 0, **options) -> list:

@@ -1,13 +1,12 @@
 """Shared by generators: split sizes, per-episode seeds, and the write loop with a progress bar."""
 from __future__ import annotations
 
-import time
 from typing import Callable, Optional, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
-from lpwm.data.format import DatasetWriter, Episode, prepare_output
+from lpwm.data.build import build_dataset, plan_from_function
+from lpwm.data.format import Episode
 
 SPLITS = ("train", "val", "test")
 
@@ -56,29 +55,18 @@ def parse_split(text: str) -> tuple[float, float, float]:
 
 def write_generated(out_dir, make_episode: Callable[[int, np.random.Generator], Episode], episodes: int,
                     seed: int, split_fracs: Sequence[float], overwrite: bool, desc: str,
-                    meta: Optional[dict] = None) -> dict:
+                    meta: Optional[dict] = None, progress: bool = True) -> dict:
     """Make `episodes` episodes with make_episode(i, rng_i), the first ones train, then val, test.
 
     Refuses an existing dataset unless overwrite. Returns a report: splits (episodes per split),
     frames, seconds, frames_per_s.
     """
     counts = split_counts(episodes, split_fracs)
-    prepare_output(out_dir, overwrite)
     rngs = episode_rngs(seed, episodes)
-    t0 = time.perf_counter()
-    n_frames, i = 0, 0
-    with tqdm(total=episodes, desc=desc, unit="ep") as bar:
-        for split, count in counts.items():
-            with DatasetWriter(out_dir, split, overwrite=overwrite, meta=meta) as w:
-                for _ in range(count):
-                    ep = make_episode(i, rngs[i])
-                    w.add(ep, name=f"{split}_{i:06d}")
-                    n_frames += ep.length
-                    i += 1
-                    bar.update(1)
-    dt = time.perf_counter() - t0
-    return {"out_dir": str(out_dir), "splits": counts, "frames": n_frames, "seconds": dt,
-            "frames_per_s": n_frames / max(dt, 1e-9)}
+    plan = plan_from_function(counts, lambda i: make_episode(i, rngs[i]))
+    rep = build_dataset(out_dir, plan, overwrite=overwrite, meta=meta, desc=desc, progress=progress)
+    return {"out_dir": str(out_dir), "splits": rep.splits, "frames": rep.frames, "seconds": rep.seconds,
+            "frames_per_s": rep.frames_per_s}
 
 
 def check_options(options: dict, allowed: dict, where: str) -> dict:
