@@ -58,14 +58,15 @@ def write_generated(out_dir, make_episode: Callable[[int, np.random.Generator], 
                     meta: Optional[dict] = None, progress: bool = True) -> dict:
     """Make `episodes` episodes with make_episode(i, rng_i), the first ones train, then val, test.
 
-    Refuses an existing dataset unless overwrite. Returns a report: splits (episodes per split),
-    frames, seconds, frames_per_s.
+    Refuses an existing dataset unless overwrite. Returns a report: splits (= episodes, episodes
+    per split), frames, seconds, frames_per_s.
     """
     counts = split_counts(episodes, split_fracs)
     rngs = episode_rngs(seed, episodes)
     plan = plan_from_function(counts, lambda i: make_episode(i, rngs[i]))
     rep = build_dataset(out_dir, plan, overwrite=overwrite, meta=meta, desc=desc, progress=progress)
-    return {"out_dir": str(out_dir), "splits": rep.splits, "frames": rep.frames, "seconds": rep.seconds,
+    return {"out_dir": str(out_dir), "splits": rep.splits, "episodes": rep.splits, "frames": rep.frames,
+            "seconds": rep.seconds,
             "frames_per_s": rep.frames_per_s}
 
 
