@@ -1,0 +1,153 @@
+"""DLPv3 encoder parts: keypoint proposals, attribute, appearance and background encoders
+(paper Appendix "Encoder"; reference-spec 1.2-1.5). The particle attention is in attention.py.
+
+Shapes: N images (frames folded into the batch), M proposals (one per patch), K particles
+given to a glimpse encoder, S glimpse side in pixels.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from lpwm.config import ParticleConfig
+from lpwm.nn.cnn import CNNEncoder
+from lpwm.nn.layers import mlp2
+from lpwm.particles.spatial import extract_glimpses, extract_patches, local_to_global, spatial_softmax
+
+
+def _cnn_out_side(side: int, ch_mult: tuple[int, ...]) -> int:
+    return side // 2 ** (len(ch_mult) - 1)
+
+
+class KeypointProposals(nn.Module):
+    """One keypoint per P x P patch from a small CNN and a spatial softmax (reference `DLPPrior`).
+
+    forward(x [N, C, H, W]) -> heatmap [N, M, h, w], kp [N, M, 2] global (y, x),
+    var [N, M, 3] (Var y, Var x, Cov yx in the patch's local coordinates).
+    The reference pads every conv of this CNN with 'replicate' (whatever `pad_mode` says).
+    """
+
+    def __init__(self, cfg: ParticleConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.enc = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult_prior, 1,
+                              pad_mode="replicate")
+
+    def forward(self, x: torch.Tensor):
+        n = x.shape[0]
+        p = self.cfg.patch_size
+        heat = self.enc(extract_patches(x, p))  # [N*M_all, 1, h, w]
+        heat = heat.reshape(n, -1, *heat.shape[-2:])
+        kp_local, var = spatial_softmax(heat)
+        kp = local_to_global(kp_local, self.cfg.image_size, p)
+        return heat, kp, var
+
+
+class AttributeEncoder(nn.Module):
+    """Offset, scale and transparency of each proposal from a fixed-size glimpse (Sec. 1.3).
+
+    forward(x [N, C, H, W], anchor [N, M, 2]) -> dict with glimpses [N, M, C, S, S],
+    offset_mu (tanh-bounded) and offset_logvar [N, M, 2], scale_raw_mu (residual logit) and
+    scale_logvar [N, M, 2], transp_logit [N, M, 1].
+    """
+
+    def __init__(self, cfg: ParticleConfig):
+        super().__init__()
+        self.cfg = cfg
+        s = cfg.glimpse_size
+        self.cnn = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult, cfg.obj_final_cnn_ch,
+                              pad_mode=cfg.pad_mode)
+        flat = cfg.obj_final_cnn_ch * _cnn_out_side(s, cfg.obj_ch_mult) ** 2
+        hid = cfg.mlp_hidden_dim
+        self.xy_head = mlp2(flat, hid, 4)
+        self.scale_xy_head = mlp2(flat, hid, 4)
+        n_logits = 2 if cfg.transparency_param == "paper" else 1
+        self.obj_on_head = mlp2(flat, hid, n_logits, bias_out=False)
+        self.reset_heads()
+
+    def reset_heads(self) -> None:
+        """The reference's initialisation: zero weights, offset logvar log(0.01^2), scale logvar
+        log(0.1^2), transparency weights zero (so z_t starts at Beta(0.1, 0.1))."""
+        for head, lv in ((self.xy_head, math.log(0.01 ** 2)), (self.scale_xy_head, math.log(0.1 ** 2))):
+            nn.init.zeros_(head[2].weight)
+            nn.init.zeros_(head[2].bias)
+            with torch.no_grad():
+                head[2].bias[2:] = lv
+        nn.init.zeros_(self.obj_on_head[2].weight)
+
+    def forward(self, x: torch.Tensor, anchor: torch.Tensor) -> dict[str, torch.Tensor]:
+        n, m = anchor.shape[:2]
+        s = self.cfg.glimpse_size
+        fixed = torch.full_like(anchor, s / self.cfg.image_size)
+        gl = extract_glimpses(x, anchor, fixed, s, padding_mode="border")
+        f = self.cnn(gl.reshape(n * m, *gl.shape[2:])).flatten(1)
+        xy = self.xy_head(f).reshape(n, m, 4)
+        sc = self.scale_xy_head(f).reshape(n, m, 4)
+        y = self.obj_on_head(f).reshape(n, m, -1)
+        return dict(glimpses=gl, offset_mu=torch.tanh(xy[..., :2]), offset_logvar=xy[..., 2:],
+                    scale_raw_mu=sc[..., :2], scale_logvar=sc[..., 2:], transp_logit=y)
+
+
+class AppearanceEncoder(nn.Module):
+    """Appearance ẑ_f from a glimpse at the particle's position and scale (Sec. 1.5).
+
+    forward(x [N, C, H, W], pos [N, K, 2], scale_logit [N, K, 2]) -> (glimpses [N, K, C, S, S],
+    feat [N, K, d_obj]).
+    """
+
+    def __init__(self, cfg: ParticleConfig):
+        super().__init__()
+        self.cfg = cfg
+        s = cfg.glimpse_size
+        self.cnn = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult, cfg.obj_final_cnn_ch,
+                              pad_mode=cfg.pad_mode)
+        flat = cfg.obj_final_cnn_ch * _cnn_out_side(s, cfg.obj_ch_mult) ** 2
+        self.to_mu = mlp2(flat, cfg.mlp_hidden_dim, cfg.feat_dim)
+
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, scale_logit: torch.Tensor):
+        n, k = pos.shape[:2]
+        gl = extract_glimpses(x, pos, torch.sigmoid(scale_logit), self.cfg.glimpse_size, "border")
+        f = self.cnn(gl.reshape(n * k, *gl.shape[2:])).flatten(1)
+        return gl, self.to_mu(f).reshape(n, k, -1)
+
+
+class BackgroundEncoder(nn.Module):
+    """μ_bg from the image with the particles' squares masked out (Sec. 1.5).
+
+    forward(x [N, C, H, W], mask [N, 1, H, W]) -> [N, d_bg].
+    """
+
+    def __init__(self, cfg: ParticleConfig):
+        super().__init__()
+        self.bg_cnn_enc = CNNEncoder(cfg.channels, cfg.bg_base_ch, cfg.bg_ch_mult,
+                                     cfg.bg_final_cnn_ch, pad_mode=cfg.pad_mode)
+        flat = cfg.bg_final_cnn_ch * _cnn_out_side(cfg.image_size, cfg.bg_ch_mult) ** 2
+        self.to_mu = mlp2(flat, cfg.mlp_hidden_dim, cfg.bg_feat_dim)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return self.to_mu(self.bg_cnn_enc(x * mask).flatten(1))
+
+
+@torch.no_grad()
+def background_mask(pos: torch.Tensor, transp: torch.Tensor, image_size: int, glimpse: int,
+                    threshold: float = 0.2) -> torch.Tensor:
+    """1 minus the union of S x S squares at the particles with z_t > threshold (Sec. 1.5).
+
+    pos [N, K, 2], transp [N, K, 1] -> [N, 1, H, W] with values in {0, 1}. Equal to placing a
+    glimpse of ones with a nearest-neighbour inverse transform at a fixed scale S/H, done here
+    with integer pixel ranges instead of K full-canvas grids.
+    """
+    n, k = pos.shape[:2]
+    h = image_size
+    s = glimpse / h
+    # canvas pixel centre c (normalised, align_corners=False) is inside when
+    # nearest(((c - t)/s + 1) * S/2 - 0.5) lies in [0, S-1]
+    coords = (torch.arange(h, device=pos.device, dtype=pos.dtype) * 2 + 1) / h - 1
+    u = ((coords[None, None, :, None] - pos[..., None, :]) / s + 1) * glimpse / 2 - 0.5  # [N,K,H,2]
+    idx = torch.round(u)  # nearest, ties to even as grid_sample
+    inside = (idx >= 0) & (idx <= glimpse - 1)
+    on = (transp[..., 0] > threshold)
+    cover = inside[..., 0][..., :, None] & inside[..., 1][..., None, :] & on[..., None, None]
+    return 1.0 - cover.any(1, keepdim=True).to(pos.dtype)

@@ -1,0 +1,158 @@
+"""LPWM: particles + latent actions + dynamics (paper Sec. 4; reference-spec 0, 1.8-1.9, 3).
+
+One module owns each part once: `encoder` (DLPv3 posterior), `decoder`, `context` (latent
+inverse dynamics + latent policy) and `dynamics`. With `horizon == 1` it is single-image DLPv3.
+
+    model = build_model(cfg.model)
+    out = model(x)                       # x [B, F, C, H, W] in [0, 1]
+    loss, logs = model.compute_loss(batch, cfg.loss)
+    roll = model.rollout(clip, cond=2, horizon=10, mode="policy")
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Optional
+
+import torch
+from torch import nn
+
+from lpwm.config import LossConfig, ModelConfig
+from lpwm.context import ContextModule, ContextOut
+from lpwm.dynamics import DynamicsModule, DynamicsOut
+from lpwm.objective import chamfer, elbo
+from lpwm.particles.decoder import ParticleDecoder, Rendering
+from lpwm.particles.model import ParticleEncoder, ParticleEncoding, gather_particles
+
+
+@dataclass
+class WorldOutput:
+    """Everything the objective and the diagnostics read. Particle fields of `post` are
+    [B, F, K, ·]; `rec` [B, F, C, H, W]; `render` fields [B, F, L, ...]; `ctx` fields
+    [B, F, M+1, d_c]; `dyn` fields [B, T, M, ·] (index j = prior of frame j+1)."""
+
+    post: ParticleEncoding
+    rec: torch.Tensor
+    render: Rendering
+    ctx: Optional[ContextOut] = None
+    dyn: Optional[DynamicsOut] = None
+    z_context: Optional[torch.Tensor] = None
+    chamfer_kp: Optional[torch.Tensor] = None
+    goal_proj: Optional[torch.Tensor] = None
+
+
+def _unfold(t: torch.Tensor, b: int) -> torch.Tensor:
+    return t.reshape(b, t.shape[0] // b, *t.shape[1:])
+
+
+def _sample(mu: torch.Tensor, logvar: torch.Tensor, deterministic: bool) -> torch.Tensor:
+    return mu if deterministic else mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        p, w = cfg.particles, cfg.world
+        self.dynamic = w.horizon > 1
+        self.encoder = ParticleEncoder(p, keep_all=self.dynamic)
+        self.decoder = ParticleDecoder(p)
+        if self.dynamic:
+            self.context = ContextModule(p, w)
+            self.dynamics = DynamicsModule(p, w)
+        self._perceptual = None
+
+    # ------------------------------------------------------------------ encode / decode
+    def encode(self, x: torch.Tensor, deterministic: bool = False) -> ParticleEncoding:
+        """x [B, F, C, H, W] -> ParticleEncoding with [B, F, K, ·] fields."""
+        b = x.shape[0]
+        enc = self.encoder(x.flatten(0, 1), deterministic)
+        return enc.map(lambda t: _unfold(t, b))
+
+    def decode(self, pos, scale, feat, transp, depth, bg) -> Rendering:
+        """Render [B, F, L, ·] particles and bg [B, F, d_bg] -> Rendering with [B, F, ...]."""
+        b = pos.shape[0]
+        r = self.decoder(pos.flatten(0, 1), scale.flatten(0, 1), feat.flatten(0, 1),
+                         transp.flatten(0, 1), depth.flatten(0, 1), bg.flatten(0, 1))
+        return Rendering(**{f.name: _unfold(getattr(r, f.name), b) for f in fields(r)})
+
+    def decode_selected(self, pos, scale, feat, transp, depth, bg, idx) -> Rendering:
+        """Render the particles `idx` [B, F, L] of [B, F, M, ·] states."""
+        def g(t):
+            return gather_particles(t.flatten(0, 1), idx.flatten(0, 1)).reshape(*idx.shape, t.shape[-1])
+        return self.decode(g(pos), g(scale), g(feat), g(transp), g(depth), bg)
+
+    @staticmethod
+    def generated_render_idx(transp: torch.Tensor, n_render: int) -> torch.Tensor:
+        """Generated frames render the L most opaque particles: topk(1 - z_t, smallest)."""
+        return torch.topk(1 - transp[..., 0], n_render, dim=-1, largest=False).indices
+
+    # ------------------------------------------------------------------ training forward
+    def goal_projection(self, goal: torch.Tensor) -> torch.Tensor:
+        """goal [B, C, H, W] -> goal conditioning [B, 1, M+1, D] (encoded with means)."""
+        g = self.encode(goal[:, None], deterministic=True)
+        return self.context.project_goal(g.z_pos, g.z_scale, g.z_transp, g.z_depth, g.z_feat, g.z_bg)
+
+    def forward(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None,
+                lang: Optional[torch.Tensor] = None, goal: Optional[torch.Tensor] = None,
+                deterministic: bool = False) -> WorldOutput:
+        """x [B, F, C, H, W] (views folded into B, view inner); actions [B, F, A];
+        lang [B, K, E]; goal [B, C, H, W]."""
+        post = self.encode(x, deterministic)
+        rend = self.decode_selected(post.z_pos, post.z_scale, post.z_feat, post.z_transp,
+                                    post.z_depth, post.z_bg, post.render_idx)
+        if not self.dynamic:
+            ch = chamfer(post.anchor.flatten(0, 1), post.kp.flatten(0, 1)).reshape(x.shape[:2])
+            return WorldOutput(post=post, rec=rend.rec, render=rend, chamfer_kp=ch)
+        goal_proj = self.goal_projection(goal) if goal is not None else None
+        ctx = self.context(post.z_pos, post.z_scale, post.z_transp, post.z_depth, post.z_feat,
+                           post.z_bg, actions=actions, lang=lang, goal_proj=goal_proj)
+        z_ctx = _sample(ctx.post_mu, ctx.post_logvar, deterministic)
+        t = x.shape[1] - 1
+        dyn = self.dynamics(post.z_pos[:, :t], post.z_scale[:, :t], post.z_transp[:, :t],
+                            post.z_depth[:, :t], post.z_feat[:, :t], post.z_bg[:, :t], z_ctx[:, 1:])
+        return WorldOutput(post=post, rec=rend.rec, render=rend, ctx=ctx, dyn=dyn, z_context=z_ctx,
+                           goal_proj=goal_proj)
+
+    def compute_loss(self, batch, loss_cfg: LossConfig, warmup: bool = False,
+                     deterministic: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss on a `lpwm.types.Batch` (frames uint8 [B, F, V, H, W, 3])."""
+        x = batch.images()  # [B, F, V, 3, H, W]
+        b, f, v = x.shape[:3]
+        x = x.transpose(1, 2).flatten(0, 1)  # [B*V, F, 3, H, W], view inner
+        actions = batch.actions.float() if batch.actions is not None else None
+        if actions is not None and v > 1:
+            actions = actions.repeat_interleave(v, 0)
+        goal = batch.goal_images()
+        if goal is not None:
+            goal = goal.flatten(0, 1)
+        lang = batch.text_embed.float() if batch.text_embed is not None else None
+        valid = batch.valid
+        if valid is not None and v > 1:
+            valid = valid.repeat_interleave(v, 0)
+        out = self(x, actions=actions if self.cfg.world.action_dim else None,
+                   lang=lang if self.cfg.world.language_dim else None,
+                   goal=goal if self.cfg.world.goal_condition else None, deterministic=deterministic)
+        loss, logs = elbo(out, x, self.cfg.particles, loss_cfg, warmup=warmup, valid=valid,
+                          perceptual=self.perceptual(loss_cfg))
+        with torch.no_grad():
+            logs["active_particles"] = (out.post.z_transp > 0.2).float().sum(-2).mean()
+            logs["beta_a"] = out.post.transp_a.mean()
+            logs["beta_b"] = out.post.transp_b.mean()
+            logs["mean_scale"] = torch.sigmoid(out.post.z_scale).mean()
+        return loss, {k: float(val) for k, val in logs.items()}
+
+    def perceptual(self, loss_cfg: LossConfig):
+        if loss_cfg.recon != "vgg":
+            return None
+        if self._perceptual is None:
+            from lpwm.metrics.lpips import PerceptualLoss
+            self._perceptual = PerceptualLoss(trunk_path=loss_cfg.vgg_weights or None)
+            self._perceptual.to(next(self.parameters()).device)
+        return self._perceptual
+
+
+def build_model(cfg: ModelConfig) -> WorldModel:
+    """The model a config describes (cfg.kind == 'lpwm'; the DVAE baseline is not built yet)."""
+    if cfg.kind != "lpwm":
+        raise NotImplementedError(f"model.kind={cfg.kind!r} is not implemented yet")
+    return WorldModel(cfg)
