@@ -517,10 +517,10 @@ def _validate_split(root: Path, split: str, info: dict, rep: ValidationReport, c
             continue
         if ep.length != entry.get("length"):
             rep.errors.append(f"{f}: has {ep.length} frames but the index says {entry.get('length')}")
-        sig = _signature(ep)
-        for key, val in sig.items():
-            if val != header[key]:
-                rep.errors.append(f"{f}: {key} is {val} but split {split!r} has {header[key]}")
+        diff = [f"{key} is {val} but split {split!r} has {header[key]}"
+                for key, val in _signature(ep).items() if val != header[key]]
+        if diff:
+            rep.errors.append(f"{f}: " + "; ".join(diff))
     d = root / split
     if d.is_dir():
         orphans = sorted(p.name for p in d.iterdir() if _EP_RE.match(p.name) and p.name not in listed)
