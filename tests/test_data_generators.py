@@ -1,0 +1,98 @@
+"""Generator registry (lazy), the balls generator (determinism, physics, options), `lpwm data make/info`."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lpwm.cli import main
+from lpwm.data import generators
+from lpwm.data.format import read_index, validate_dataset
+from lpwm.data.generators import balls
+from lpwm.data.generators.common import check_options, episode_rngs, split_counts
+
+
+def test_registry_names_and_lazy_imports():
+    assert generators.names() == ["balls", "balls-stochastic", "physics2d", "obj3d", "pusher",
+                                  "ogbench-scene", "ogbench-cube"]
+    assert generators.module_name("ogbench-cube") == "lpwm.data.generators.ogbench_gen"
+    with pytest.raises(ValueError, match="unknown generator"):
+        generators.module_name("nope")
+    code = ("import sys, lpwm.data.generators as g; g.names(); "
+            "print(any(m.startswith('lpwm.data.generators.') for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_balls_deterministic_by_seed():
+    a = balls.tiny_episodes(3, 10, 32, seed=5)
+    b = balls.tiny_episodes(4, 10, 32, seed=5)  # episode i does not depend on how many are made
+    c = balls.tiny_episodes(3, 10, 32, seed=6)
+    assert all(np.array_equal(x.frames, y.frames) and np.array_equal(x.states, y.states) for x, y in zip(a, b))
+    assert not np.array_equal(a[0].frames, c[0].frames)
+    s = balls.tiny_episodes(2, 10, 32, seed=5, stochastic=True)
+    assert np.array_equal(s[0].frames, balls.tiny_episodes(1, 10, 32, seed=5, stochastic=True)[0].frames)
+
+
+@pytest.mark.parametrize("size", [64, 128])
+def test_balls_frames_and_states(size):
+    ep = balls.make_episode(np.random.default_rng(0), 20, size, n_balls=4, shapes="mixed")
+    assert ep.frames.shape == (20, 1, size, size, 3) and ep.frames.dtype == np.uint8
+    assert ep.states.shape == (20, 4, 5) and np.abs(ep.states[..., :2]).max() < 1
+    assert ep.meta["state_fields"] == ["y", "x", "vy", "vx", "radius"] and ep.frames.max() > 100
+    # the object centre pixel carries its colour (object 3 is drawn last, never covered)
+    y, x = ((ep.states[0, 3, :2] + 1) * size / 2).astype(int)
+    assert np.abs(ep.frames[0, 0, y, x] / 255.0 - ep.meta["colors"][3]).max() < 0.02
+
+
+def test_elastic_collisions_conserve_energy_and_stochastic_kicks():
+    o = check_options({"n_balls": 6, "speed": 0.06}, balls.DEFAULTS, "balls")
+    pos, vel, r = balls.simulate(np.random.default_rng(0), 300, 64, o)
+    energy = ((r ** 2)[None] * (vel ** 2).sum(-1)).sum(-1)
+    assert np.ptp(energy) / energy.mean() < 1e-9
+    assert (pos >= r[:, None] - 1e-9).all() and (pos <= 64 - r[:, None] + 1e-9).all()
+    o["stochastic"] = True
+    _, vel_s, _ = balls.simulate(np.random.default_rng(0), 300, 64, o)
+    energy_s = ((r ** 2)[None] * (vel_s ** 2).sum(-1)).sum(-1)
+    assert np.ptp(energy_s) / energy_s.mean() > 0.01  # kicks change the energy
+    assert np.linalg.norm(vel_s, axis=-1).max() < 2 * 0.08 * 64  # capped at kicks; collisions may exceed a bit
+
+
+def test_options_are_checked():
+    with pytest.raises(ValueError, match="unknown option.*n_bals"):
+        balls.make_episode(np.random.default_rng(0), 4, 32, n_bals=3)
+    with pytest.raises(ValueError, match="shapes"):
+        balls.make_episode(np.random.default_rng(0), 4, 32, shapes="star")
+    assert check_options({"stochastic": "true", "n_balls": "5"}, balls.DEFAULTS, "b")["n_balls"] == 5
+    with pytest.raises(ValueError, match="true or false"):
+        check_options({"stochastic": "maybe"}, balls.DEFAULTS, "b")
+    with pytest.raises(ValueError, match="cannot place"):
+        balls.make_episode(np.random.default_rng(0), 4, 32, n_balls=8, radius_min=0.3, radius_max=0.3)
+
+
+def test_split_counts_and_rngs():
+    assert split_counts(10, (0.8, 0.1, 0.1)) == {"train": 8, "val": 1, "test": 1}
+    assert split_counts(2, (0.8, 0.1, 0.1)) == {"train": 2}
+    assert split_counts(3, (0.0, 0.5, 0.5)) == {"val": 1, "test": 2}
+    with pytest.raises(ValueError):
+        split_counts(5, (1, -1, 0))
+    r1, r2 = episode_rngs(0, 2)
+    assert r1.integers(1 << 30) != r2.integers(1 << 30)
+
+
+def test_cli_make_and_info(tmp_path, capsys):
+    out = tmp_path / "balls"
+    assert main(["data", "make", "balls-stochastic", "--out", str(out), "--episodes", "10", "--frames", "8",
+                 "--size", "32", "--opt", "n_balls=2", "--opt", "shapes=square"]) == 0
+    idx = read_index(out)
+    assert {k: v["num_episodes"] for k, v in idx["splits"].items()} == {"train": 8, "val": 1, "test": 1}
+    assert idx["meta"]["options"]["stochastic"] is True and idx["meta"]["options"]["shapes"] == "square"
+    assert main(["data", "make", "balls", "--out", str(out), "--episodes", "2", "--frames", "4"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert main(["data", "info", str(out)]) == 0
+    assert "train: 8 episodes, 64 frames" in capsys.readouterr().out
+    (out / "test" / "ep_000000.npz").write_bytes(b"broken")
+    assert main(["data", "info", str(out)]) == 1
+    assert "test/ep_000000.npz: unreadable" in capsys.readouterr().out
+    assert main(["data", "make", "balls", "--out", str(out), "--episodes", "2", "--frames", "4", "--overwrite"]) == 0
+    assert validate_dataset(out).ok
