@@ -140,14 +140,27 @@ class ParticleAttentionEncoder(nn.Module):
             order="attributes", mask_inputs=True, mask_init_std=0.2)
         self.pte = TokenTransformer(d, cfg.enc_layers, cfg.enc_heads)
         self.particle_decoder = AttentionHeads(d, cfg.feat_dim, cfg.bg_feat_dim)
+        self.n_views = cfg.n_views
+        if cfg.n_views > 1:
+            self.view_embeddings = nn.Parameter(torch.randn(1, 1, cfg.n_views, 1, d) * std)
 
-    def forward(self, x, pos, scale, feat, transp, score, origin, bg_mu):
+    def forward(self, x, pos, scale, feat, transp, score, origin, bg_mu, n_frames: int = 1):
+        """With V > 1 views the N = B*V*F images are ordered (scene, view, frame) and the
+        attention spans the tokens of all views of a frame, each view with its embedding."""
         k = pos.shape[1]
         pt = self.basic_particle_proj(pos, scale, feat, transp=transp, origin=origin, score=score)
         bt = self.basic_particle_proj.project_bg(bg_mu)
         ctx = self.to_latent(self.ctx_cnn_enc(x)).flatten(1)
         tokens = torch.cat([pt + self.particle_embeddings[0], (bt + self.bg_embeddings[0, 0])[:, None],
                             (ctx + self.ctx_embeddings[0, 0])[:, None]], 1)
-        out = self.pte(tokens)
+        if self.n_views > 1:
+            v, f = self.n_views, n_frames
+            t = tokens.reshape(-1, v, f, *tokens.shape[1:])  # [B, V, F, K+2, D]
+            t = t + self.view_embeddings[0, 0][None, :, None]
+            b = t.shape[0]
+            t = t.transpose(1, 2).reshape(b * f, v * (k + 2), -1)
+            out = self.pte(t).reshape(b, f, v, k + 2, -1).transpose(1, 2).reshape(tokens.shape)
+        else:
+            out = self.pte(tokens)
         dm, dl, fd, fl, bd, bl = self.particle_decoder(out[:, :k], out[:, k])
         return dict(depth_mu=dm, depth_logvar=dl, feat_delta=fd, feat_logvar=fl, bg_delta=bd, bg_logvar=bl)

@@ -120,7 +120,8 @@ class ParticleEncoder(nn.Module):
         self.scale_anchor = logit(cfg.anchor_s)
         self.log_min, self.log_max = math.log(cfg.obj_on_min), math.log(cfg.obj_on_max)
 
-    def forward(self, x: torch.Tensor, deterministic: bool = False) -> ParticleEncoding:
+    def forward(self, x: torch.Tensor, deterministic: bool = False, n_frames: int = 1) -> ParticleEncoding:
+        """x [N, C, H, W] -> ParticleEncoding; with V views, N = B*V*n_frames ordered (scene, view, frame)."""
         cfg = self.cfg
         n_render = cfg.n_render
         heat, kp, var = self.prior_encoder(x)
@@ -156,7 +157,7 @@ class ParticleEncoder(nn.Module):
         bg_enc_mu = self.bg_encoder(x, mask)
         score = per["V"] / 15.0 - 1.0
         att = self.particle_inter_enc(x, z_pos, z_scale, feat_hat, z_transp, score,
-                                      self.origins if self.keep_all else None, bg_enc_mu)
+                                      self.origins if self.keep_all else None, bg_enc_mu, n_frames)
         z_depth = _sample(att["depth_mu"], att["depth_logvar"], deterministic)
         feat_mu = feat_hat + att["feat_delta"]
         bg_mu = bg_enc_mu + att["bg_delta"]
