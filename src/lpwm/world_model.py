@@ -44,7 +44,7 @@ def _unfold(t: torch.Tensor, b: int) -> torch.Tensor:
     return t.reshape(b, t.shape[0] // b, *t.shape[1:])
 
 
-def _sample(mu: torch.Tensor, logvar: torch.Tensor, deterministic: bool) -> torch.Tensor:
+def sample_gauss(mu: torch.Tensor, logvar: torch.Tensor, deterministic: bool) -> torch.Tensor:
     return mu if deterministic else mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
 
 
@@ -106,7 +106,7 @@ class WorldModel(nn.Module):
         goal_proj = self.goal_projection(goal) if goal is not None else None
         ctx = self.context(post.z_pos, post.z_scale, post.z_transp, post.z_depth, post.z_feat,
                            post.z_bg, actions=actions, lang=lang, goal_proj=goal_proj)
-        z_ctx = _sample(ctx.post_mu, ctx.post_logvar, deterministic)
+        z_ctx = sample_gauss(ctx.post_mu, ctx.post_logvar, deterministic)
         t = x.shape[1] - 1
         dyn = self.dynamics(post.z_pos[:, :t], post.z_scale[:, :t], post.z_transp[:, :t],
                             post.z_depth[:, :t], post.z_feat[:, :t], post.z_bg[:, :t], z_ctx[:, 1:])
@@ -144,7 +144,7 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def rollout(self, clip: torch.Tensor, cond: int, horizon: int, mode: str = "policy",
                 deterministic: bool = True, actions: Optional[torch.Tensor] = None,
-                lang: Optional[torch.Tensor] = None, goal: Optional[torch.Tensor] = None) -> Rollout:
+                lang: Optional[torch.Tensor] = None, goal: Optional[torch.Tensor] = None):
         """Generate `horizon` frames after `cond` conditioning frames of `clip` [B, F, C, H, W].
 
         mode "policy": latent actions sampled from the latent policy (means when deterministic);
@@ -156,7 +156,8 @@ class WorldModel(nn.Module):
             raise ValueError("rollouts need a dynamics model (model.world.horizon > 1)")
         if mode not in ("policy", "latent_action"):
             raise ValueError(f"mode={mode!r}: expected 'policy' or 'latent_action'")
-        return _rollout(self, clip, cond, horizon, mode, deterministic, actions, lang, goal)
+        from lpwm.rollout import rollout
+        return rollout(self, clip, cond, horizon, mode, deterministic, actions, lang, goal)
 
     def perceptual(self, loss_cfg: LossConfig):
         if loss_cfg.recon != "vgg":
@@ -166,79 +167,6 @@ class WorldModel(nn.Module):
             self._perceptual = PerceptualLoss(trunk_path=loss_cfg.vgg_weights or None)
             self._perceptual.to(next(self.parameters()).device)
         return self._perceptual
-
-
-@dataclass
-class Rollout:
-    """A generated clip: `frames` [B, c+h, C, H, W] (the c conditioning frames reconstructed,
-    then h generated), particle states [B, c+h, M, ·], bg [B, c+h, d_bg], latent actions
-    `z_context` [B, c+h-1, M+1, d_c] (index j: transition j -> j+1) and the particles rendered
-    in generated frames `render_idx_generated` [B, h, L]."""
-
-    frames: torch.Tensor
-    z_pos: torch.Tensor
-    z_scale: torch.Tensor
-    z_transp: torch.Tensor
-    z_depth: torch.Tensor
-    z_feat: torch.Tensor
-    z_bg: torch.Tensor
-    z_context: torch.Tensor
-    render_idx_generated: torch.Tensor
-    cond_render_idx: torch.Tensor
-    goal_proj: Optional[torch.Tensor] = None
-
-
-def _rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actions, lang, goal):
-    """Reference `sample_from_x` semantics (reference-spec 3 and fixtures README 4.6), with each
-    ground-truth frame encoded once instead of once per step."""
-    T = model.cfg.world.horizon
-    if not 1 <= cond <= T + 1:
-        raise ValueError(f"cond={cond} must be in [1, T+1={T + 1}]")
-    need = cond + horizon if mode == "latent_action" else cond
-    if clip.shape[1] < need:
-        raise ValueError(f"clip has {clip.shape[1]} frames; mode={mode!r} with cond={cond} and "
-                         f"horizon={horizon} needs {need}")
-    n_total = cond + horizon
-    if actions is not None and actions.shape[1] < n_total:
-        actions = torch.cat([actions, actions[:, -1:].expand(-1, n_total - actions.shape[1], -1)], 1)
-    goal_proj = model.goal_projection(goal) if goal is not None else None
-    gt = model.encode(clip[:, :need], deterministic=True)
-    keys = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")
-    hist = {k: getattr(gt, k)[:, :cond] for k in keys}
-
-    def ctx_on(states, lo, hi):
-        return model.context(*(states[k][:, lo:hi] for k in ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")),
-                             actions=None if actions is None else actions[:, lo:hi], lang=lang, goal_proj=goal_proj)
-
-    c0 = ctx_on(hist, 0, cond)
-    z_ctx = [_sample(c0.post_mu, c0.post_logvar, deterministic)[:, 1:cond]]  # transitions 0..cond-2
-    if mode == "latent_action":
-        gts = {k: getattr(gt, k) for k in keys}
-        for n in range(cond - 1, n_total - 1):
-            lo = max(0, n + 1 - T)
-            c = ctx_on(gts, lo, n + 2)
-            z_ctx.append(_sample(c.post_mu[:, -1:], c.post_logvar[:, -1:], deterministic))
-    z_ctx = torch.cat(z_ctx, 1) if z_ctx[0].shape[1] or len(z_ctx) > 1 else z_ctx[0]
-    gen_idx = []
-    for n in range(cond - 1, n_total - 1):
-        lo = max(0, n + 1 - T)
-        if mode == "policy":
-            c = ctx_on(hist, lo, n + 1)
-            z_new = _sample(c.prior_mu[:, -1:], c.prior_logvar[:, -1:], deterministic)
-            z_ctx = torch.cat([z_ctx, z_new], 1)
-        d = model.dynamics(*(hist[k][:, lo:n + 1] for k in keys), z_ctx[:, lo:n + 1]).last()
-        new = dict(z_pos=d.pos_mu, z_scale=d.scale_mu, z_depth=d.depth_mu, z_feat=d.feat_mu, z_bg=d.bg_mu,
-                   z_transp=(d.transp_a / (d.transp_a + d.transp_b))[..., None])
-        hist = {k: torch.cat([hist[k], new[k]], 1) for k in keys}
-    cond_rend = model.decode_selected(*(hist[k][:, :cond] for k in ("z_pos", "z_scale", "z_feat", "z_transp", "z_depth", "z_bg")),
-                                      gt.render_idx[:, :cond])
-    frames = [cond_rend.rec]
-    idx = WorldModel.generated_render_idx(hist["z_transp"][:, cond:], model.cfg.particles.n_render)
-    if horizon > 0:
-        gen = model.decode_selected(*(hist[k][:, cond:] for k in ("z_pos", "z_scale", "z_feat", "z_transp", "z_depth", "z_bg")), idx)
-        frames.append(gen.rec)
-    return Rollout(frames=torch.cat(frames, 1), z_context=z_ctx, render_idx_generated=idx,
-                   cond_render_idx=gt.render_idx[:, :cond], goal_proj=goal_proj, **hist)
 
 
 def build_model(cfg: ModelConfig) -> WorldModel:
