@@ -77,9 +77,10 @@ class _SplitStore:
             self.frames = np.empty(frame_shape, dtype=np.uint8)
         elif cached:
             self.frames = np.load(cache[0], mmap_mode="r")
-        else:
+        else:  # built under a private name, then renamed: concurrent builders (DDP ranks) are safe
             cache[0].parent.mkdir(parents=True, exist_ok=True)
-            self.frames = np.lib.format.open_memmap(cache[0], mode="w+", dtype=np.uint8, shape=frame_shape)
+            building = cache[0].with_name(f"{cache[0].stem}.{os.getpid()}.tmp.npy")
+            self.frames = np.lib.format.open_memmap(building, mode="w+", dtype=np.uint8, shape=frame_shape)
         A, SS = info["action_dim"], info["state_shape"]
         self.actions = np.zeros((F, A), np.float32) if cond["actions"] else None
         self.states = np.zeros((F, *SS), np.float32) if cond["states"] else None
@@ -115,7 +116,11 @@ class _SplitStore:
                 self.instruction.append(ep.instruction or "")
         if cache is not None and not cached:
             self.frames.flush()
-            cache[1].write_text(json.dumps(self._cache_key()))
+            del self.frames
+            os.replace(building, cache[0])
+            key_tmp = cache[1].with_name(f"{cache[1].name}.{os.getpid()}.tmp")
+            key_tmp.write_text(json.dumps(self._cache_key()))
+            os.replace(key_tmp, cache[1])
             self.frames = np.load(cache[0], mmap_mode="r")
         # frames after the first done of an episode are padding carried by the file
         first_done = np.array([s + int(np.argmax(self.done[s:t])) for s, t in zip(self.starts[:-1], self.starts[1:])])
