@@ -102,3 +102,11 @@ def test_bad_arguments(root):
         WindowDataset(root, "val", 3, views=[2])
     with pytest.raises(DataError, match="no split 'test'"):
         WindowDataset(root, "test", 3)
+
+
+def test_other_collate_functions_still_see_items(root):
+    ds = WindowDataset(root, "val", 3)
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))  # torch's default_collate
+    assert batch["frames"].shape == (4, 3, 2, 8, 8, 3) and batch["instruction"] == ["task 3"] * 4
+    items = ds.__getitems__([0, 1, 2])
+    assert len(items) == 3 and np.array_equal(items[2]["frames"], ds[2]["frames"]) and len(items[1:]) == 2

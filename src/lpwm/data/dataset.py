@@ -17,7 +17,8 @@ import json
 import os
 import warnings
 from pathlib import Path
-from typing import Optional, Sequence
+from collections.abc import Sequence
+from typing import Optional
 
 import numpy as np
 import torch
@@ -206,7 +207,8 @@ class WindowDataset(Dataset):
 
     Item i is a dict of numpy arrays: frames uint8 [window, V, H, W, 3], done / valid bool
     [window], and where present actions float32 [window, A], states [window, N, S], goal uint8
-    [V, H, W, 3], text_embed [K, E], instruction str; plus episode / offset. Use `collate`.
+    [V, H, W, 3], text_embed [K, E], instruction str; plus episode / offset. Use `collate`
+    (`__getitems__` gathers a whole batch at once; any other collate_fn still sees item dicts).
     """
 
     def __init__(self, root, split: str, window: int, views: Optional[Sequence[int]] = None,
@@ -236,16 +238,16 @@ class WindowDataset(Dataset):
     def __len__(self) -> int:
         return len(self._ep)
 
-    def __getitems__(self, indices) -> dict:
+    def __getitems__(self, indices) -> "StackedItems":
+        """Many windows in one gather (the DataLoader calls this for each batch)."""
         idx = np.asarray(indices, dtype=np.int64)
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
             raise IndexError(f"window index out of range for {len(self)} windows")
-        out = self.store.gather(self._ep[idx], self._offset[idx], self.window, self.goal_mode, self.max_goal_dist)
-        out["_stacked"] = True
-        return out
+        return StackedItems(self.store.gather(self._ep[idx], self._offset[idx], self.window, self.goal_mode,
+                                              self.max_goal_dist))
 
     def __getitem__(self, i: int) -> dict:
-        return _unstack(self.__getitems__([i]))
+        return self.__getitems__([i])[0]
 
 
 class EpisodeDataset(Dataset):
@@ -265,11 +267,23 @@ class EpisodeDataset(Dataset):
             raise IndexError(f"episode index {e} out of range for {len(self)} episodes")
         e = e % len(self)
         ep = np.array([e])
-        return _unstack(self.store.gather(ep, np.zeros(1, np.int64), int(self.lengths[e])))
+        return StackedItems(self.store.gather(ep, np.zeros(1, np.int64), int(self.lengths[e])))[0]
 
 
-def _unstack(batch: dict) -> dict:
-    return {k: v[0] for k, v in batch.items() if k != "_stacked"}
+class StackedItems(Sequence):
+    """Items gathered at once: behaves as a list of item dicts (made on access, so any collate_fn
+    works), while `collate` uses the stacked arrays in `.stacked` directly."""
+
+    def __init__(self, stacked: dict):
+        self.stacked = stacked
+
+    def __len__(self) -> int:
+        return len(self.stacked["frames"])
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        return {k: v[i] for k, v in self.stacked.items()}
 
 
 def _pad_time(items: list, key: str, L: int, fill) -> np.ndarray:
@@ -304,14 +318,14 @@ def _stack_items(items: list) -> dict:
 
 
 def collate(items) -> Batch:
-    """Items (or the stacked dict `WindowDataset.__getitems__` returns) -> `lpwm.types.Batch`.
+    """Items (a list of item dicts, or the `StackedItems` of `WindowDataset.__getitems__`) -> Batch.
 
     frames uint8 [B, T, V, H, W, 3]; actions float32 [B, T, A]; text_embed float32 [B, K, E] padded
     with zeros to the longest K in the batch, text_mask bool [B, K] (True = real token);
     instruction list of B str; goal uint8 [B, V, H, W, 3]; done / valid bool [B, T]; states float32
     [B, T, N, S]. Absent fields are None.
     """
-    b = items if isinstance(items, dict) else _stack_items(list(items))
+    b = items.stacked if isinstance(items, StackedItems) else _stack_items(list(items))
     t = torch.from_numpy
     text = mask = None
     if b.get("text_embed") is not None:
