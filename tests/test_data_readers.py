@@ -112,19 +112,19 @@ def test_language_datasets(tmp_path, kind, key, A):
 
 
 def test_panda_two_views(tmp_path):
-    for view, shade in (("view1", 0), ("view2", 100)):
+    for task, view, shade in (("1C", "view1", 0), ("1C", "view2", 100), ("1T", "view1", 0), ("1T", "view2", 100)):
         for e in range(2):
-            d = tmp_path / "panda" / "1C" / view / f"episode_{e:04d}"
-            for t in range(30):
+            d = tmp_path / "panda" / task / view / f"episode_{e:04d}"
+            for t in range(26 if task == "1C" else 21):  # one frame over each task's limit
                 png(d / f"rgb_{t:04d}.png", shade + t)
                 torch.save({"action": torch.full((3,), float(t)), "is_terminal": torch.tensor(t >= 20)},
                            d / f"metadata_{t:04d}.pt")
             png(d / "goal_0000.png", 250)
     rep = readers.convert("panda", tmp_path / "panda", tmp_path / "out", image_size=8, progress=False,
                           valid_ratio=0.5)
-    assert rep.splits == {"train": 1, "val": 1}
-    ep = episodes(tmp_path / "out")["train"][0]
-    assert ep.frames.shape == (25, 2, 8, 8, 3)  # 1C frames are cut at 25
+    assert rep.splits == {"train": 2, "val": 2}
+    ep, ep_t = episodes(tmp_path / "out")["train"]
+    assert ep.frames.shape == (25, 2, 8, 8, 3) and ep_t.length == 20  # cut at 25 (1C) and 20 (1T) frames
     assert ep.frames[3, 1, 0, 0, 0] == 103 and ep.actions.shape == (25, 3)
     assert ep.done.tolist() == [False] * 20 + [True] * 5 and ep.goal[1, 0, 0, 0] == 120  # last real frame
     b = EpisodeDataset(tmp_path / "out", "train")[0]

@@ -186,7 +186,8 @@ def convert_panda(root, out_dir, image_size=128, overwrite=False, skip_bad=False
         limit = min(PANDA_FRAMES[task[:2]], ep_len)
         for k, d in enumerate(v1):
             split = "train" if k < len(v1) - n_val else "val"
-            plan[split].append((f"{task}/{d.name}", str(d), (lambda d=d, task=task: _panda_episode(d, task, limit, image_size, views, rep))))
+            plan[split].append((f"{task}/{d.name}", str(d),
+                                (lambda d=d, task=task, limit=limit: _panda_episode(d, task, limit, image_size, views, rep))))
     meta = {"image_size": image_size, "ep_len": ep_len, "valid_ratio": valid_ratio, "tasks": present, "views": views}
     return run("panda", root, out_dir, plan, rep, overwrite, skip_bad, progress, meta)
 
