@@ -32,6 +32,7 @@ from lpwm.context import merge_views, split_views
 from lpwm.nn.layers import mlp2
 from lpwm.nn.tokens import ParticleTokenProjection, patch_origins
 from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
+from lpwm.particles.model import beta_from_logit
 
 
 @dataclass
@@ -57,16 +58,6 @@ class DynamicsOut:
         return DynamicsOut(*(getattr(self, f)[:, -1:] for f in self.__dataclass_fields__))
 
 
-def beta_from_logit(y: torch.Tensor, log_min: float, log_max: float
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Tied Beta concentrations from one logit (reference-spec 1.4): a * b = r_min * r_max."""
-    g = torch.sigmoid(y)
-    a = ((1 - g) * log_min + g * log_max).exp()
-    gb = 1 - g
-    b = ((1 - gb) * log_min + gb * log_max).exp()
-    return a, b
-
-
 class DynamicsHeads(nn.Module):
     """Output heads (reference `ParticleFeatureDecoderDyn`), each Linear -> GELU -> Linear.
 
@@ -84,17 +75,17 @@ class DynamicsHeads(nn.Module):
         self.features_head = mlp2(dim, hidden, 2 * feat_dim)
         self.bg_backbone = nn.Sequential(nn.Linear(dim, hidden), nn.GELU())
         self.bg_features_head = nn.Linear(hidden, 2 * bg_feat_dim)
-        with torch.no_grad():  # the reference's init: start at the prior's mean
+        # the reference's init: start near the prior's mean. Its scale bias is the plain logit of
+        # q = 0.75 * anchor_s + 1e-5 (not `lpwm.particles.model.logit`, whose 1e-5 sits in the
+        # denominator instead).
+        q = 0.75 * anchor_s + 1e-5
+        with torch.no_grad():
             for head, mu_bias, lv_bias in ((self.offset_xy_head, 0.0, math.log(0.1 ** 2)),
-                                           (self.scale_xy_head, _logit(0.75 * anchor_s + 1e-5),
+                                           (self.scale_xy_head, math.log(q / (1 - q)),
                                             math.log(0.2 ** 2))):
                 head[-1].weight.zero_()
                 head[-1].bias[:2].fill_(mu_bias)
                 head[-1].bias[2:].fill_(lv_bias)
-
-
-def _logit(p: float) -> float:
-    return math.log(p / (1 - p))
 
 
 class DynamicsModule(nn.Module):
