@@ -1,0 +1,109 @@
+"""The pusher environment: gymnasium registration, seeded tasks, the expert solves, random does not;
+and `make_env` for OGBench with fast render settings."""
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def env():
+    for mod in ("mujoco", "gymnasium"):
+        if importlib.util.find_spec(mod) is None:
+            pytest.skip(f"needs {mod} (pip install 'lpwm[sim]')")
+    from lpwm.envs.render import RenderError, choose_gl_backend
+
+    try:
+        choose_gl_backend()
+    except RenderError as e:
+        pytest.skip(f"MuJoCo cannot render offscreen here: {e}")
+    from lpwm.envs import make_env
+
+    e = make_env("lpwm/Pusher-v0")
+    yield e
+    e.close()
+
+
+def _run(env, policy, seed):
+    env.reset(seed=seed)
+    for _ in range(env.unwrapped.max_steps):
+        _, _, terminated, truncated, info = env.step(policy())
+        if terminated or truncated:
+            break
+    return info["success"]
+
+
+def test_spaces_reset_and_goal(env):
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (2, 64, 64, 3) and obs.dtype == np.uint8 and env.observation_space.contains(obs)
+    assert info["goal_image"].shape == (2, 64, 64, 3)
+    assert not np.array_equal(info["goal_image"], obs)
+    assert not info["success"]
+    u = env.unwrapped
+    assert u.object_name(u.task["object"]) in info["instruction"]
+    obs2, info2 = env.reset(seed=0)
+    np.testing.assert_array_equal(obs, obs2)
+    assert info2["instruction"] == info["instruction"]
+    _, info3 = env.reset(seed=1, options={"object": 0, "region": "center", "num_objects": 2})
+    assert info3["task"]["region"] == "center" and len(info3["object_xy"]) == 2
+    with pytest.raises(ValueError, match="region"):
+        env.reset(seed=1, options={"region": "moon"})
+
+
+def test_expert_succeeds_random_does_not(env):
+    from lpwm.envs.pusher import expert_action
+
+    expert = [_run(env, lambda: expert_action(env), seed) for seed in range(5)]
+    rand = [_run(env, env.action_space.sample, 100 + seed) for seed in range(5)]
+    assert sum(expert) >= 4, expert
+    assert sum(rand) <= 1, rand
+
+
+def test_hindsight_instruction_reports_the_moved_object(env):
+    from lpwm.envs.pusher import expert_action
+
+    env.reset(seed=3)
+    u = env.unwrapped
+    start = u.object_xy()
+    assert u.hindsight_instruction(start) == "leave the objects where they are"
+    for _ in range(u.max_steps):
+        *_, terminated, truncated, info = env.step(expert_action(env))
+        if terminated or truncated:
+            break
+    if info["success"]:
+        assert u.hindsight_instruction(start) == (f"push the {u.object_name(u.task['object'])} to "
+                                                  f"{info['instruction'].split(' to ', 1)[1]}")
+
+
+def test_bad_arguments():
+    if importlib.util.find_spec("gymnasium") is None or importlib.util.find_spec("mujoco") is None:
+        pytest.skip("needs gymnasium and mujoco")
+    from lpwm.envs import make_env
+
+    with pytest.raises(ValueError, match="views"):
+        make_env("pusher", views=3)
+    if importlib.util.find_spec("ogbench") is not None:
+        with pytest.raises(ValueError, match="unknown environment"):
+            make_env("no-such-env")
+
+
+@pytest.mark.filterwarnings("ignore:.*precision lowered")
+def test_make_env_ogbench_fast_render():
+    for mod in ("mujoco", "gymnasium", "ogbench"):
+        if importlib.util.find_spec(mod) is None:
+            pytest.skip(f"needs {mod} (pip install 'lpwm[sim]')")
+    from lpwm.envs import make_env
+
+    env = make_env("visual-scene-v0")
+    try:
+        model = env.unwrapped._model
+        assert model.vis.quality.shadowsize == 0 and model.vis.quality.offsamples == 0
+        assert not model.light_castshadow.any()
+        ob, info = env.reset(seed=0, options=dict(task_id=1, render_goal=True))
+        assert ob.shape == (64, 64, 3) and info["goal_rendered"].shape == (64, 64, 3)
+        ob, _, _, _, info = env.step(env.action_space.sample())
+        assert "success" in info
+    finally:
+        env.close()
