@@ -1,0 +1,389 @@
+"""Checkpoints that survive a crash at any instant and load without executing code.
+
+A checkpoint is a folder `RUN/checkpoints/step_00000200-<id>/` holding
+
+    model.safetensors   the model's state_dict (weights and buffers)
+    optim.safetensors   every tensor of the optimizer's state_dict
+    state.json          step, resolved config, the optimizer state's structure (tensors replaced
+                        by references into optim.safetensors), the RNG states of every process
+                        (python, numpy, torch CPU and CUDA), the data-stream position, metrics,
+                        and the SHA-256 of both tensor files
+
+The folder is written under a temporary name in the same directory, each file fsync'ed, then
+renamed into place; `checkpoints/index.json` (replaced atomically: temporary file, fsync,
+os.replace) names the folders that are `last`, `best_elbo` (lowest validation loss) and
+`best_lpips`. The index is the commit point: a crash before it is replaced leaves the previous
+checkpoints in force, and folders it does not name are removed on the next save.
+
+Reading uses safetensors and json only; nothing is unpickled.
+"""
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import os
+import random
+import secrets
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+FORMAT = 1
+MODEL_FILE = "model.safetensors"
+OPTIM_FILE = "optim.safetensors"
+STATE_FILE = "state.json"
+INDEX_FILE = "index.json"
+SLOTS = ("last", "best_elbo", "best_lpips")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, incomplete, corrupt or of an unknown format."""
+
+
+# ---------------------------------------------------------------------------------------------
+# atomic files
+
+
+def fsync_dir(path: str | Path) -> None:
+    """Make a rename or file creation inside `path` durable (no-op where unsupported)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Replace `path` with `data` so that readers see the old or the new content, never a mix."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def atomic_write_json(path: str | Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# nested state (optimizer state_dict) <-> JSON structure + flat tensors
+
+
+def flatten_state(obj: Any) -> tuple[Any, dict[str, torch.Tensor]]:
+    """Split a nested state (dicts, lists, tuples, scalars, tensors) into a JSON-able structure
+    and a flat {name: tensor} dict; tensors become {"__tensor__": name} in the structure."""
+    tensors: dict[str, torch.Tensor] = {}
+
+    def enc(x: Any, where: str) -> Any:
+        if isinstance(x, torch.Tensor):
+            name = f"t{len(tensors)}"
+            tensors[name] = x.detach().to("cpu", copy=True).contiguous()
+            return {"__tensor__": name}
+        if isinstance(x, tuple):
+            return {"__tuple__": [enc(v, f"{where}[{i}]") for i, v in enumerate(x)]}
+        if isinstance(x, list):
+            return [enc(v, f"{where}[{i}]") for i, v in enumerate(x)]
+        if isinstance(x, dict):
+            if all(isinstance(k, str) and not k.startswith("__") for k in x):
+                return {k: enc(v, f"{where}.{k}") for k, v in x.items()}
+            return {"__items__": [[enc(k, where), enc(v, f"{where}[{k!r}]")] for k, v in x.items()]}
+        if x is None or isinstance(x, (bool, int, float, str)):
+            return x
+        raise TypeError(f"cannot store a {type(x).__name__} at {where or 'top level'} in a "
+                        "checkpoint (only tensors, numbers, strings, lists, tuples and dicts)")
+
+    return enc(obj, ""), tensors
+
+
+def unflatten_state(structure: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    """Inverse of `flatten_state`."""
+    if isinstance(structure, list):
+        return [unflatten_state(v, tensors) for v in structure]
+    if isinstance(structure, dict):
+        if "__tensor__" in structure:
+            name = structure["__tensor__"]
+            if name not in tensors:
+                raise CheckpointError(f"optimizer state refers to a missing tensor {name!r}")
+            return tensors[name]
+        if "__tuple__" in structure:
+            return tuple(unflatten_state(v, tensors) for v in structure["__tuple__"])
+        if "__items__" in structure:
+            return {unflatten_state(k, tensors): unflatten_state(v, tensors)
+                    for k, v in structure["__items__"]}
+        return {k: unflatten_state(v, tensors) for k, v in structure.items()}
+    return structure
+
+
+# ---------------------------------------------------------------------------------------------
+# RNG states
+
+
+def _b64(t: torch.Tensor) -> str:
+    return base64.b64encode(t.cpu().numpy().tobytes()).decode("ascii")
+
+
+def _unb64(s: str) -> torch.Tensor:
+    return torch.frombuffer(bytearray(base64.b64decode(s)), dtype=torch.uint8).clone()
+
+
+def capture_rng(device: torch.device | None = None) -> dict[str, Any]:
+    """The generator states of python, numpy, torch CPU and (if used) torch CUDA, as JSON."""
+    py = random.getstate()
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": [py[0], list(py[1]), py[2]],
+        "numpy": {"kind": kind, "keys": [int(k) for k in keys], "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "torch": _b64(torch.get_rng_state()),
+    }
+    if device is not None and device.type == "cuda":
+        state["cuda"] = _b64(torch.cuda.get_rng_state(device))
+    return state
+
+
+def restore_rng(state: dict[str, Any], device: torch.device | None = None) -> None:
+    """Set the generators back to a state from `capture_rng`."""
+    try:
+        v, internal, gauss = state["python"]
+        random.setstate((v, tuple(internal), gauss))
+        n = state["numpy"]
+        np.random.set_state((n["kind"], np.asarray(n["keys"], dtype=np.uint32), n["pos"],
+                             n["has_gauss"], n["cached_gaussian"]))
+        torch.set_rng_state(_unb64(state["torch"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"bad RNG state in checkpoint ({e})") from e
+    if device is not None and device.type == "cuda":
+        if "cuda" not in state:
+            raise CheckpointError("the checkpoint was written without a CUDA RNG state; "
+                                  "it cannot continue exactly on a GPU")
+        torch.cuda.set_rng_state(_unb64(state["cuda"]), device)
+
+
+# ---------------------------------------------------------------------------------------------
+# one checkpoint folder
+
+
+@dataclass
+class Checkpoint:
+    """A checkpoint read back from disk. `optim_state` is None when it was not loaded."""
+
+    path: Path
+    step: int
+    config: dict[str, Any]
+    model_state: dict[str, torch.Tensor]
+    optim_state: dict[str, Any] | None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def _cpu_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    # A copy per tensor: safetensors refuses tensors that share memory (tied weights).
+    return {k: v.detach().to("cpu", copy=True).contiguous() for k, v in state.items()}
+
+
+def write_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor],
+                     optim_state: dict[str, Any] | None, meta: dict[str, Any]) -> Path:
+    """Write a new checkpoint folder `path` atomically (it must not exist yet).
+
+    meta must be JSON-able and hold at least "step" and "config".
+    """
+    path = Path(path)
+    if path.exists():
+        raise CheckpointError(f"{path} already exists; checkpoints are never overwritten")
+    for key in ("step", "config"):
+        if key not in meta:
+            raise CheckpointError(f"checkpoint meta lacks {key!r}")
+    tmp = path.parent / f".tmp-{path.name}-{secrets.token_hex(4)}"
+    tmp.mkdir(parents=True)
+    try:
+        save_file(_cpu_state(model_state), str(tmp / MODEL_FILE), metadata={"format": "pt"})
+        structure, tensors = flatten_state(optim_state) if optim_state is not None else (None, {})
+        save_file(tensors, str(tmp / OPTIM_FILE), metadata={"format": "pt"})
+        files = {}
+        for name in (MODEL_FILE, OPTIM_FILE):
+            _fsync_file(tmp / name)
+            files[name] = {"sha256": _sha256(tmp / name), "bytes": (tmp / name).stat().st_size}
+        state = dict(meta, format=FORMAT, optim_structure=structure, files=files,
+                     written=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        with open(tmp / STATE_FILE, "w") as f:
+            f.write(json.dumps(state, indent=1) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        fsync_dir(tmp)
+        _publish(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def _publish(tmp: Path, final: Path) -> None:
+    """Rename a finished temporary folder to its final name (one atomic rename)."""
+    os.replace(tmp, final)
+    fsync_dir(final.parent)
+
+
+def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
+                    load_optimizer: bool = True, verify: bool = True) -> Checkpoint:
+    """Read a checkpoint folder (safetensors and json only). `verify` checks the SHA-256 sums."""
+    path = Path(path)
+    state_path = path / STATE_FILE
+    if not state_path.is_file():
+        raise CheckpointError(f"{path} is not a checkpoint folder (no {STATE_FILE})")
+    try:
+        state = json.loads(state_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{state_path}: unreadable ({e})") from e
+    if state.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: checkpoint format {state.get('format')!r}, "
+                              f"this lpwm reads format {FORMAT}")
+    names = [MODEL_FILE] + ([OPTIM_FILE] if load_optimizer else [])
+    for name in names:
+        f = path / name
+        if not f.is_file():
+            raise CheckpointError(f"{path}: {name} is missing")
+        if verify and _sha256(f) != state["files"][name]["sha256"]:
+            raise CheckpointError(f"{f}: SHA-256 does not match state.json (corrupt file)")
+    device = str(map_location)
+    model_state = load_file(str(path / MODEL_FILE), device=device)
+    optim_state = None
+    if load_optimizer and state.get("optim_structure") is not None:
+        optim_state = unflatten_state(state["optim_structure"],
+                                      load_file(str(path / OPTIM_FILE), device=device))
+    meta = {k: v for k, v in state.items() if k not in ("optim_structure",)}
+    return Checkpoint(path=path, step=int(state["step"]), config=state["config"],
+                      model_state=model_state, optim_state=optim_state, meta=meta)
+
+
+# ---------------------------------------------------------------------------------------------
+# the checkpoints of a run
+
+
+class CheckpointManager:
+    """The `checkpoints/` folder of a run: saves new checkpoints and keeps last / best ones.
+
+    Only one process (global rank 0) may save.
+    """
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    @property
+    def index_path(self) -> Path:
+        return self.root / INDEX_FILE
+
+    def index(self) -> dict[str, Any]:
+        """{"last": {"dir", "step"}, "best_elbo": {"dir", "step", "value"}, ...} (slots present)."""
+        if not self.index_path.is_file():
+            return {}
+        try:
+            index = json.loads(self.index_path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{self.index_path}: unreadable ({e})") from e
+        return {k: v for k, v in index.items() if k in SLOTS}
+
+    def path(self, which: str = "last") -> Path | None:
+        """The folder in slot `which`, or None if the run has none there."""
+        if which not in SLOTS:
+            raise CheckpointError(f"unknown checkpoint slot {which!r}; expected one of {SLOTS}")
+        entry = self.index().get(which)
+        return self.root / entry["dir"] if entry else None
+
+    def load(self, which: str = "last", map_location: str | torch.device = "cpu",
+             load_optimizer: bool = True) -> Checkpoint:
+        path = self.path(which)
+        if path is None:
+            have = ", ".join(self.index()) or "none"
+            raise CheckpointError(f"{self.root}: no {which!r} checkpoint (slots present: {have})")
+        return read_checkpoint(path, map_location, load_optimizer=load_optimizer)
+
+    def save(self, step: int, model_state: dict[str, torch.Tensor],
+             optim_state: dict[str, Any] | None, meta: dict[str, Any],
+             val_loss: float | None = None, lpips: float | None = None) -> Path:
+        """Write a checkpoint for `step`, make it `last` (and best_* when it improves), commit
+        the index, then remove folders that no slot names any more."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        name = f"step_{step:08d}-{secrets.token_hex(3)}"
+        meta = dict(meta, step=step, metrics={"val_loss": val_loss, "lpips": lpips})
+        path = write_checkpoint(self.root / name, model_state, optim_state, meta)
+        index = self.index()
+        index["last"] = {"dir": name, "step": step}
+        for slot, value in (("best_elbo", val_loss), ("best_lpips", lpips)):
+            if value is not None and (slot not in index or value < index[slot]["value"]):
+                index[slot] = {"dir": name, "step": step, "value": float(value)}
+        atomic_write_json(self.index_path, dict(index, format=FORMAT))
+        self.cleanup()
+        return path
+
+    def cleanup(self) -> None:
+        """Remove temporary folders and checkpoint folders that no slot of the index names."""
+        if not self.root.is_dir():
+            return
+        keep = {entry["dir"] for entry in self.index().values()}
+        for child in self.root.iterdir():
+            stale = child.name.startswith(".tmp-") or (
+                child.name.startswith("step_") and child.name not in keep)
+            if child.is_dir() and stale:
+                shutil.rmtree(child, ignore_errors=True)
+
+
+def find_checkpoint(path: str | Path, which: str = "last") -> Path:
+    """A checkpoint folder from a run folder (slot `which`) or from a checkpoint folder itself."""
+    path = Path(path)
+    if (path / STATE_FILE).is_file():
+        return path
+    for root in (path / "checkpoints", path):
+        if (root / INDEX_FILE).is_file():
+            found = CheckpointManager(root).path(which)
+            if found is None:
+                raise CheckpointError(f"{path}: the run has no {which!r} checkpoint")
+            return found
+    raise CheckpointError(f"{path}: neither a run folder nor a checkpoint folder")
+
+
+def load_model(path: str | Path, which: str = "last", device: str | torch.device = "cpu"):
+    """Build the model a checkpoint was trained with and load its weights (eval mode).
+
+    path: a run folder or a checkpoint folder. Returns (model, LpwmConfig).
+    """
+    from lpwm.config import LpwmConfig
+    from lpwm.world_model import build_model
+
+    ckpt = read_checkpoint(find_checkpoint(path, which), map_location=device, load_optimizer=False)
+    cfg = LpwmConfig.from_dict(ckpt.config)
+    model = build_model(cfg.model)
+    model.load_state_dict(ckpt.model_state)
+    return model.to(device).eval(), cfg

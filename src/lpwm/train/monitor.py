@@ -1,0 +1,136 @@
+"""What a run reports: metrics.jsonl, TensorBoard events, the progress bar and sample images.
+
+Only the main process (global rank 0) creates a `RunMonitor` that writes; the others get one with
+`enabled=False`, on which every method is a no-op.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+# Health signals the model may return in its logs; shown on the progress bar when present.
+HEALTH_KEYS = ("active_particles", "beta_a", "beta_b", "mean_scale")
+
+
+def _short(v: float) -> str:
+    return f"{v:.4g}" if math.isfinite(v) else str(v)
+
+
+class RunMonitor:
+    """Appends records to RUN/metrics.jsonl, mirrors scalars to TensorBoard and drives tqdm."""
+
+    def __init__(self, run_dir: Path, enabled: bool, start_step: int, total_steps: int,
+                 progress: bool = True, tensorboard: bool = True):
+        self.run_dir = Path(run_dir)
+        self.enabled = enabled
+        self._metrics = None
+        self._tb = None
+        self._bar = None
+        self.tb_error: str | None = None
+        if not enabled:
+            return
+        self._metrics = open(self.run_dir / "metrics.jsonl", "a", buffering=1)
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                # purge_step drops events a crashed run wrote after the checkpoint we resume from
+                self._tb = SummaryWriter(str(self.run_dir / "tb"),
+                                         purge_step=start_step if start_step else None)
+            except ImportError as e:
+                self.tb_error = f"TensorBoard events disabled ({e})"
+        if progress:
+            from tqdm import tqdm
+            self._bar = tqdm(total=total_steps, initial=start_step, desc="train", unit="step",
+                             dynamic_ncols=True, file=sys.stderr)
+
+    def say(self, message: str) -> None:
+        """A line for the person watching (stderr, without breaking the progress bar)."""
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._bar.write(message, file=sys.stderr)
+        else:
+            print(message, file=sys.stderr, flush=True)
+
+    def record(self, kind: str, step: int, values: dict[str, Any]) -> None:
+        """One JSON line {"kind", "step", "time", ...values} in metrics.jsonl."""
+        if self._metrics is None:
+            return
+        line = {"kind": kind, "step": step, "time": round(time.time(), 3)}
+        line.update(values)
+        self._metrics.write(json.dumps(line) + "\n")
+
+    def scalars(self, step: int, values: dict[str, float], prefix: str = "train") -> None:
+        if self._tb is None:
+            return
+        for k, v in values.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                self._tb.add_scalar(f"{prefix}/{k}", v, step)
+
+    def advance(self, n: int = 1) -> None:
+        if self._bar is not None:
+            self._bar.update(n)
+
+    def show(self, values: dict[str, float]) -> None:
+        """Put the loss and the health signals present in `values` on the progress bar."""
+        if self._bar is None:
+            return
+        shown = {k: _short(values[k]) for k in ("loss",) + HEALTH_KEYS if k in values}
+        self._bar.set_postfix(shown, refresh=False)
+
+    def image(self, step: int, name: str, grid: np.ndarray) -> Path | None:
+        """Save a uint8 [H, W, 3] grid as RUN/samples/<name>_<step>.png (and to TensorBoard)."""
+        if not self.enabled:
+            return None
+        from PIL import Image
+
+        folder = self.run_dir / "samples"
+        folder.mkdir(exist_ok=True)
+        path = folder / f"{name}_{step:08d}.png"
+        Image.fromarray(grid).save(path)
+        if self._tb is not None:
+            self._tb.add_image(f"samples/{name}", grid, step, dataformats="HWC")
+        return path
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+        if self._metrics is not None:
+            self._metrics.close()
+            self._metrics = None
+
+
+def image_grid(images: torch.Tensor, pad: int = 2) -> np.ndarray:
+    """Tile images into one uint8 [H', W', 3] array.
+
+    images: [R, C, H, W, 3] (R rows of C frames) or [N, H, W, 3], uint8 or float in [0, 1];
+    channel-first float [.., 3, H, W] is accepted too.
+    """
+    x = images.detach().cpu()
+    if x.shape[-1] != 3 and x.shape[-3] == 3:
+        x = x.movedim(-3, -1)
+    if x.dtype != torch.uint8:
+        x = (x.float().clamp(0, 1) * 255).round().to(torch.uint8)
+    if x.dim() == 4:
+        x = x.unsqueeze(0)
+    if x.dim() != 5 or x.shape[-1] != 3:
+        raise ValueError(f"image_grid: expected [R, C, H, W, 3] or [N, H, W, 3], got "
+                         f"{tuple(images.shape)}")
+    r, c, h, w, _ = x.shape
+    grid = np.full((r * (h + pad) + pad, c * (w + pad) + pad, 3), 255, dtype=np.uint8)
+    for i in range(r):
+        for j in range(c):
+            y0, x0 = pad + i * (h + pad), pad + j * (w + pad)
+            grid[y0:y0 + h, x0:x0 + w] = x[i, j].numpy()
+    return grid

@@ -1,0 +1,502 @@
+"""The training loop: one `Trainer` for the CPU, one CUDA GPU, and many processes under torchrun.
+
+    trainer = Trainer(cfg, "runs/tiny")            # model and data built from the config
+    result = trainer.fit()
+    result = Trainer.resume("runs/tiny", steps=4000).fit()
+
+Optimisation follows reference-spec 5.1: Adam with the config's lr, betas, eps and weight decay,
+no scheduler, no clipping. The first `train.warmup_steps` optimizer steps call the loss with
+`warmup=True` (reference-spec 2, "Warmup"). One optimizer step averages the gradients of
+`train.grad_accum` micro-batches of `data.batch_size` windows on every process; under DDP the
+gradients are all-reduced once per optimizer step.
+
+The model contract (lpwm.world_model): `compute_loss(batch, loss_cfg, warmup=False)` returns a
+scalar loss tensor and a dict of float logs. An optional `sample_images(batch)` returning images
+([R, C, H, W, 3] uint8 or float in [0, 1]) is saved to RUN/samples at every checkpoint.
+
+The hot loop reads nothing back from the device: losses stay on the device until a log,
+evaluation or checkpoint step, where one check covers every step since the previous one.
+"""
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import random
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset
+from torch.utils.data.distributed import DistributedSampler
+
+from lpwm.config import LossConfig, LpwmConfig
+from lpwm.train import distributed as dist_utils
+from lpwm.train.checkpoint import (CheckpointError, CheckpointManager, capture_rng,
+                                   restore_rng)
+from lpwm.train.monitor import RunMonitor, image_grid
+from lpwm.train.rundir import RunDirError, check_run_dir, write_run_dir
+from lpwm.train.stream import BatchStream
+
+_STOP_REASONS = {1: "time limit (train.max_minutes)", 2: "SIGTERM"}
+_NO_STEP = 2 ** 62
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss or one of its terms became NaN or infinite; training stopped at `step`."""
+
+    def __init__(self, step: int, terms: dict[str, float], checkpoint: Path | None,
+                 checkpoint_step: int | None):
+        self.step, self.terms, self.checkpoint = step, terms, checkpoint
+        bad = [k for k, v in terms.items() if not math.isfinite(v)]
+        shown = ", ".join(f"{k}={v:.4g}" for k, v in terms.items()) or "no logs recorded"
+        where = (f"the last good checkpoint is {checkpoint} (step {checkpoint_step})"
+                 if checkpoint is not None else "no checkpoint had been written yet")
+        super().__init__(
+            f"non-finite loss at step {step}: non-finite terms: {', '.join(bad) or 'loss'}; "
+            f"all terms: {shown}. Training stopped; {where}. Lower train.lr or check the data, "
+            "then continue with `lpwm train --resume RUN`.")
+
+
+@dataclass
+class TrainResult:
+    """How `fit` ended: `reason` is "done", "time limit (train.max_minutes)" or "SIGTERM"."""
+
+    run_dir: Path
+    step: int
+    reason: str
+    checkpoint: Path | None
+    last_log: dict[str, float] = field(default_factory=dict)
+
+
+class _LossModule(nn.Module):
+    """Routes `forward` to `model.compute_loss`, so that DDP sees (and syncs) a forward call."""
+
+    def __init__(self, model: nn.Module, loss_cfg: LossConfig):
+        super().__init__()
+        self.model = model
+        self.loss_cfg = loss_cfg
+
+    def forward(self, batch, warmup: bool):
+        return self.model.compute_loss(batch, self.loss_cfg, warmup=warmup)
+
+
+def _seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.manual_seed(seed)
+
+
+def _make_deterministic() -> None:
+    import os
+
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True)
+    torch.backends.cudnn.benchmark = False
+    torch.backends.cudnn.deterministic = True
+
+
+class ModelUnavailableError(ImportError):
+    """lpwm.world_model (build_model) is not part of this installation."""
+
+
+def _build_model(cfg: LpwmConfig) -> nn.Module:
+    try:
+        from lpwm.world_model import build_model
+    except ModuleNotFoundError as e:
+        if e.name == "lpwm.world_model":
+            raise ModelUnavailableError("lpwm.world_model is not available in this "
+                                        "installation; pass a model to Trainer(model=...)") from e
+        raise
+    return build_model(cfg.model)
+
+
+def _as_float(v: Any) -> float:
+    return float(v.detach().float().item()) if isinstance(v, torch.Tensor) else float(v)
+
+
+class Trainer:
+    """Trains `model` (default: `build_model(cfg.model)`) on `train_data` (default: the
+    `train` split of `WindowDataset(cfg.data.path, ..., horizon + 1)`), writing `run_dir`.
+
+    resume: continue the run in `run_dir` from its last checkpoint (see `Trainer.resume`).
+    overwrite: delete an existing run folder first (refused for folders that are not runs).
+    deterministic: deterministic kernels (needed for bitwise-equal resumes on CUDA).
+    val_batches: batches per process in each evaluation.
+    """
+
+    def __init__(self, cfg: LpwmConfig, run_dir: str | Path, *, model: nn.Module | None = None,
+                 train_data: Dataset | None = None, val_data: Dataset | None = None,
+                 collate_fn: Callable[[list], Any] | None = None, resume: bool = False,
+                 overwrite: bool = False, progress: bool = True, tensorboard: bool = True,
+                 deterministic: bool = False, find_unused_parameters: bool = False,
+                 val_batches: int = 20, sample_count: int = 4):
+        self.cfg = copy.deepcopy(cfg).validate()
+        tc = self.cfg.train
+        self.run_dir = Path(run_dir)
+        self.info, self.device = dist_utils.setup_distributed(tc.device)
+        if deterministic:
+            _make_deterministic()
+        check_run_dir(self.run_dir, self.info, resume, overwrite)
+        notes: list[str] = []
+        self.ckpts = CheckpointManager(self.run_dir / "checkpoints")
+        self.val_batches = val_batches
+
+        _seed_all(tc.seed)  # identical initial weights on every process
+        self.model = (model if model is not None else _build_model(self.cfg)).to(self.device)
+        if not callable(getattr(self.model, "compute_loss", None)):
+            raise TypeError(f"{type(self.model).__name__} has no compute_loss(batch, loss_cfg, "
+                            "warmup) method")
+        self.optimizer = torch.optim.Adam(
+            [p for p in self.model.parameters() if p.requires_grad], lr=tc.lr,
+            betas=tuple(tc.adam_betas), eps=tc.adam_eps, weight_decay=tc.weight_decay)
+        train_data, self.val_data, self.collate_fn = self._datasets(train_data, val_data,
+                                                                    collate_fn, notes)
+        self._cuda = self.device.type == "cuda"
+        self.stream = BatchStream(train_data, self.collate_fn, self.cfg.data.batch_size,
+                                  self.info, tc.seed, self.cfg.data.num_workers, self._cuda)
+        shown = self.val_data if self.val_data is not None else train_data
+        n, total = min(sample_count, len(shown)), len(shown)  # type: ignore[arg-type]
+        spread = [round(i * (total - 1) / max(n - 1, 1)) for i in range(n)]  # across episodes
+        self._sample_batch = self.collate_fn([shown[i] for i in spread]) if n else None
+        if model is None and self._sample_batch is not None:
+            self._check_data_fits(self._sample_batch.frames)
+
+        self.step = 0
+        self._elapsed_before = 0.0
+        rng = self._load_last(notes) if resume else None  # before DDP copies the weights
+        notes = write_run_dir(self.run_dir, self.cfg, self.info, resume) + notes
+
+        self._ddp: DistributedDataParallel | None = None
+        forward: nn.Module = _LossModule(self.model, self.cfg.loss)
+        if self.info.distributed:
+            self._ddp = DistributedDataParallel(
+                forward, device_ids=[self.device.index] if self._cuda else None,
+                find_unused_parameters=find_unused_parameters)
+            forward = self._ddp
+        self._forward = torch.compile(forward) if tc.compile else forward
+
+        self.monitor = RunMonitor(self.run_dir, self.info.is_main, self.step, tc.steps,
+                                  progress=progress, tensorboard=tensorboard)
+        for note in notes + ([self.monitor.tb_error] if self.monitor.tb_error else []):
+            self.monitor.say(note)
+            self.monitor.record("note", self.step, {"message": note})
+        self._reset_window()
+        self._last_log: dict[str, float] = {}
+        self._sigterm = False
+        self._sampling_ok = True
+        # Last of all, so that nothing above shifts the random streams of training.
+        if rng is not None:
+            restore_rng(rng, self.device)
+        elif not resume:
+            _seed_all(tc.seed + 1 + self.info.rank)  # different noise on every process
+
+    @classmethod
+    def resume(cls, run_dir: str | Path, steps: int | None = None, data: str | None = None,
+               **kwargs: Any) -> "Trainer":
+        """A Trainer that continues RUN from its last checkpoint, exactly where it stopped.
+
+        steps: a new total number of optimizer steps; data: a new data.path (the data moved).
+        """
+        run_dir = Path(run_dir)
+        config = run_dir / "config.json"
+        if not config.is_file():
+            raise RunDirError(f"{run_dir} is not a run folder (no config.json)")
+        cfg = LpwmConfig.from_json(config)
+        if steps is not None:
+            cfg.train.steps = steps
+        if data is not None:
+            cfg.data.path = str(data)
+        return cls(cfg, run_dir, resume=True, **kwargs)
+
+    # ------------------------------------------------------------------------------ set-up
+
+    def _datasets(self, train_data, val_data, collate_fn, notes: list[str]):
+        if train_data is None or collate_fn is None:
+            from lpwm.data.dataset import WindowDataset, collate
+
+            collate_fn = collate_fn or collate
+            if train_data is None:
+                if not self.cfg.data.path:
+                    raise ValueError("data.path is empty: give the data folder (--data DIR)")
+                window = self.cfg.model.world.horizon + 1
+                train_data = WindowDataset(self.cfg.data.path, "train", window)
+                if val_data is None and self.cfg.train.eval_every > 0:
+                    try:
+                        val_data = WindowDataset(self.cfg.data.path, "val", window)
+                    except (FileNotFoundError, ValueError) as e:
+                        notes.append(f"no validation split, so no evaluation ({e})")
+        if val_data is not None and len(val_data) == 0:  # type: ignore[arg-type]
+            val_data = None
+        return train_data, val_data, collate_fn
+
+    def _check_data_fits(self, frames: torch.Tensor) -> None:
+        """Frames [B, T+1, V, H, W, 3] against the model config, before a cryptic shape error."""
+        p = self.cfg.model.particles
+        _, t, v, h, w, _ = frames.shape
+        if (h, w) != (p.image_size, p.image_size) or v != p.n_views:
+            raise ValueError(f"the data in {self.cfg.data.path} has {v} view(s) of {h}x{w} "
+                             f"images, the model expects {p.n_views} of {p.image_size}x"
+                             f"{p.image_size}: set model.particles.image_size / n_views (or "
+                             "choose a preset made for this data)")
+
+    def _load_last(self, notes: list[str]) -> dict | None:
+        """Load weights, optimizer, step and data position; return this process's RNG state."""
+        ckpt = self.ckpts.load("last", map_location="cpu")
+        try:
+            self.model.load_state_dict(ckpt.model_state)
+        except RuntimeError as e:
+            raise CheckpointError(f"{ckpt.path} does not fit the model built from the run's "
+                                  f"config: {e}") from e
+        if ckpt.optim_state is not None:
+            self.optimizer.load_state_dict(ckpt.optim_state)
+        self.step = ckpt.step
+        self._elapsed_before = float(ckpt.meta.get("elapsed_s", 0.0))
+        data, saved_world = dict(ckpt.meta["data"]), ckpt.meta.get("world_size", 1)
+        rngs = ckpt.meta.get("rng") or []
+        notes.append(f"resumed from {ckpt.path.name} (step {ckpt.step})")
+        if saved_world == self.info.world_size and len(rngs) == saved_world:
+            self.stream.load_state_dict(data)
+            return rngs[self.info.rank]
+        # Another number of processes: the shards differ, so only an approximate continuation.
+        per_rank = data["index"] * saved_world // self.info.world_size
+        data["index"] = per_rank - per_rank % self.cfg.data.batch_size
+        self.stream.load_state_dict(data)
+        notes.append(f"the checkpoint was written by {saved_world} process(es), this run has "
+                     f"{self.info.world_size}: data order and noise continue approximately, "
+                     "not exactly")
+        _seed_all(self.cfg.train.seed + 1 + self.info.rank + 7919 * ckpt.step)
+        return None
+
+    # ------------------------------------------------------------------------------ the loop
+
+    def fit(self) -> TrainResult:
+        """Train to `train.steps` (or until the time limit or SIGTERM); checkpoint on the way."""
+        tc = self.cfg.train
+        t_start = time.monotonic()
+        self._t_log, self._step_log = t_start, self.step
+        reason = "done"
+        old_handler = self._install_sigterm()
+        try:
+            if self.step == 0 and self.info.is_main and self._sample_batch is not None:
+                self.monitor.image(0, "data", image_grid(self._sample_batch.frames[:, :, 0]))
+            self.monitor.say(f"training {self.run_dir} from step {self.step} to {tc.steps} on "
+                             f"{self.info.world_size} x {self.device}")
+            while self.step < tc.steps:
+                loss, logs = self._train_step(self.step < tc.warmup_steps)
+                self.step += 1
+                self._track(loss, logs)
+                step, at_end = self.step, self.step >= tc.steps
+                log_now = step % tc.log_every == 0 or at_end
+                eval_now = (tc.eval_every > 0 and self.val_data is not None
+                            and (step % tc.eval_every == 0 or at_end))
+                ckpt_now = step % tc.ckpt_every == 0 or at_end
+                stop = self._local_stop(t_start)
+                # One process may stop on its own; several agree at the next sync step.
+                if log_now or eval_now or ckpt_now or (stop and not self.info.distributed):
+                    stop = self._check_health(stop)
+                    if log_now or stop:
+                        self._log()
+                    val = self._evaluate() if eval_now else None
+                    if ckpt_now or eval_now or stop:
+                        self._save(val, time.monotonic() - t_start)
+                    if stop:
+                        reason = _STOP_REASONS[stop]
+                self.monitor.advance()
+                if reason != "done":
+                    self.monitor.say(f"stopped at step {self.step}: {reason}")
+                    self.monitor.record("stop", self.step, {"reason": reason})
+                    break
+        finally:
+            if old_handler is not None:
+                signal.signal(signal.SIGTERM, old_handler)
+            self.monitor.close()
+        last = self.ckpts.path("last") if self.info.is_main else None
+        return TrainResult(self.run_dir, self.step, reason, last, dict(self._last_log))
+
+    def _autocast(self):
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
+                              enabled=self.cfg.train.bf16)
+
+    def _train_step(self, warmup: bool) -> tuple[torch.Tensor, dict[str, Any]]:
+        """One optimizer step over `grad_accum` micro-batches; returns the mean loss and logs."""
+        accum = self.cfg.train.grad_accum
+        self.optimizer.zero_grad(set_to_none=True)
+        losses, logs_sum = [], {}
+        for i in range(accum):
+            batch = next(self.stream)
+            if self._cuda:
+                batch = batch.to(self.device, non_blocking=True)
+            no_sync = self._ddp is not None and i < accum - 1
+            with self._ddp.no_sync() if no_sync else contextlib.nullcontext():
+                with self._autocast():
+                    loss, logs = self._forward(batch, warmup)
+                if loss.dim() != 0:
+                    raise ValueError(f"compute_loss returned a loss of shape "
+                                     f"{tuple(loss.shape)}; expected a scalar")
+                (loss / accum).backward()
+            losses.append(loss.detach().float())
+            for k, v in logs.items():
+                logs_sum[k] = logs_sum.get(k, 0.0) + v
+        self.optimizer.step()
+        mean = losses[0] if accum == 1 else torch.stack(losses).mean()
+        return mean, {k: v / accum for k, v in logs_sum.items()}
+
+    def _reset_window(self) -> None:
+        self._win_losses: list[torch.Tensor] = []
+        self._win_logs: dict[str, Any] = {}
+        self._unchecked: list[tuple[int, torch.Tensor]] = []
+        self._recent_logs: dict[int, dict[str, Any]] = {}
+        self._bad_local = _NO_STEP
+
+    def _track(self, loss: torch.Tensor, logs: dict[str, Any]) -> None:
+        """Remember this step's loss and logs; host-side logs are checked for NaN/Inf at once."""
+        self._win_losses.append(loss)
+        self._unchecked.append((self.step, loss))
+        self._recent_logs[self.step] = logs
+        for k, v in logs.items():
+            self._win_logs[k] = self._win_logs.get(k, 0.0) + v
+        host_bad = any(isinstance(v, (int, float)) and not math.isfinite(v) for v in logs.values())
+        if host_bad and self._bad_local == _NO_STEP:
+            self._bad_local = self.step
+            if not self.info.distributed:
+                self._check_health(0)  # raises, naming the first bad step (maybe an earlier one)
+
+    def _local_stop(self, t_start: float) -> int:
+        if self._sigterm:
+            return 2
+        limit = self.cfg.train.max_minutes
+        return 1 if limit > 0 and time.monotonic() - t_start > 60.0 * limit else 0
+
+    def _check_health(self, stop: int) -> int:
+        """The one device read of a sync step: first non-finite step and stop request, agreed
+        by all processes. Raises NonFiniteLossError; returns the agreed stop code."""
+        steps = torch.tensor([s for s, _ in self._unchecked], device=self.device)
+        finite = torch.isfinite(torch.stack([l for _, l in self._unchecked]))
+        first_bad = torch.where(finite, _NO_STEP, steps).min().clamp(max=self._bad_local)
+        flags = torch.stack([-first_bad, torch.tensor(stop, device=self.device)])
+        bad_neg, stop = dist_utils.all_reduce_max(flags).tolist()
+        if -bad_neg < _NO_STEP:
+            self._fail(-bad_neg)
+        self._unchecked, self._recent_logs = [], {}
+        return int(stop)
+
+    def _fail(self, step: int) -> None:
+        terms = {k: _as_float(v) for k, v in self._recent_logs.get(step, {}).items()}
+        losses = dict(self._unchecked)
+        if step in losses:
+            terms = {"loss": _as_float(losses[step]), **terms}
+        last = self.ckpts.index().get("last")
+        path = self.ckpts.root / last["dir"] if last else None
+        err = NonFiniteLossError(step, terms, path, last["step"] if last else None)
+        self.monitor.record("nonfinite", step, {"terms": terms, "message": str(err)})
+        self.monitor.say(str(err))
+        self.monitor.close()
+        raise err
+
+    def _log(self) -> None:
+        n = len(self._win_losses)
+        if n == 0:
+            return
+        loss = dist_utils.all_reduce_sum(torch.stack(self._win_losses).mean().reshape(1))
+        now = time.monotonic()
+        dt, steps = max(now - self._t_log, 1e-9), self.step - self._step_log
+        per_step = self.cfg.data.batch_size * self.cfg.train.grad_accum * self.info.world_size
+        values = {"loss": loss.item() / self.info.world_size}
+        values.update({k: _as_float(v) / n for k, v in self._win_logs.items()})
+        values.update({"lr": self.optimizer.param_groups[0]["lr"], "epoch": self.stream.epoch,
+                       "warmup": self.step <= self.cfg.train.warmup_steps,
+                       "steps_per_s": steps / dt, "samples_per_s": steps * per_step / dt})
+        self.monitor.record("train", self.step, values)
+        self.monitor.scalars(self.step, values)
+        self.monitor.show(values)
+        self._last_log = values
+        self._t_log, self._step_log = now, self.step
+        self._win_losses, self._win_logs = [], {}
+
+    # ------------------------------------------------------------------------------ eval, save
+
+    @contextlib.contextmanager
+    def _side_rng(self, seed: int):
+        """Evaluation and sampling draw from their own seeded streams, so that they neither
+        depend on nor disturb the training streams."""
+        state = capture_rng(self.device)
+        was_training = self.model.training
+        try:
+            _seed_all(seed)
+            self.model.eval()
+            with torch.no_grad(), self._autocast():
+                yield
+        finally:
+            self.model.train(was_training)
+            restore_rng(state, self.device)
+
+    def _evaluate(self) -> dict[str, float] | None:
+        """Mean validation loss and logs over up to `val_batches` batches per process."""
+        sampler = DistributedSampler(self.val_data, num_replicas=self.info.world_size,
+                                     rank=self.info.rank, shuffle=False)
+        loader = DataLoader(self.val_data, batch_size=self.cfg.data.batch_size, sampler=sampler,
+                            collate_fn=self.collate_fn, pin_memory=self._cuda)
+        sums: dict[str, Any] = {}
+        with self._side_rng(self.cfg.train.seed + 99991 + self.info.rank):
+            for i, batch in enumerate(loader):
+                if i >= self.val_batches:
+                    break
+                loss, logs = self.model.compute_loss(batch.to(self.device, non_blocking=True),
+                                                     self.cfg.loss, warmup=False)
+                for k, v in [("loss", loss.detach().float()), ("batches", 1.0), *logs.items()]:
+                    sums[k] = sums.get(k, 0.0) + v
+        keys = sorted(sums)
+        totals = torch.tensor([_as_float(sums[k]) for k in keys], device=self.device)
+        totals = dict(zip(keys, dist_utils.all_reduce_sum(totals).tolist()))
+        count = totals.pop("batches")
+        val = {f"val_{k}": v / count for k, v in totals.items()}
+        self.monitor.record("val", self.step, val)
+        self.monitor.scalars(self.step, val, prefix="val")
+        self.monitor.say(f"step {self.step}: val loss {val['val_loss']:.5g}")
+        return val
+
+    def _save(self, val: dict[str, float] | None, elapsed: float) -> None:
+        rngs = dist_utils.all_gather_objects(capture_rng(self.device))
+        if not self.info.is_main:
+            return
+        meta = {"config": self.cfg.to_dict(), "rng": rngs, "data": self.stream.state_dict(),
+                "world_size": self.info.world_size, "elapsed_s": self._elapsed_before + elapsed,
+                "torch": torch.__version__}
+        val = val or {}
+        path = self.ckpts.save(self.step, self.model.state_dict(), self.optimizer.state_dict(),
+                               meta, val_loss=val.get("val_loss"), lpips=val.get("val_lpips"))
+        kept = {k: val[k] for k in ("val_loss", "val_lpips") if k in val}
+        self.monitor.record("checkpoint", self.step, {"dir": path.name, **kept})
+        self._save_samples()
+
+    def _save_samples(self) -> None:
+        sample = getattr(self.model, "sample_images", None)
+        if not (callable(sample) and self._sampling_ok and self._sample_batch is not None):
+            return
+        try:
+            with self._side_rng(self.cfg.train.seed + 7):
+                images = sample(self._sample_batch.to(self.device))
+            self.monitor.image(self.step, "model", image_grid(images))
+        except Exception as e:  # a broken visualisation must not end a long run
+            self._sampling_ok = False
+            msg = f"sample_images failed at step {self.step} and is disabled: {e!r}"
+            self.monitor.say(msg)
+            self.monitor.record("note", self.step, {"message": msg})
+
+    def _install_sigterm(self):
+        """SIGTERM (cluster pre-emption, torchrun shutting down) asks for a checkpoint and stop."""
+        if threading.current_thread() is not threading.main_thread():
+            return None
+
+        def handler(signum, frame):
+            self._sigterm = True
+
+        return signal.signal(signal.SIGTERM, handler)
