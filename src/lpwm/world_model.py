@@ -159,6 +159,26 @@ class WorldModel(nn.Module):
         from lpwm.rollout import rollout
         return rollout(self, clip, cond, horizon, mode, deterministic, actions, lang, goal)
 
+    @torch.no_grad()
+    def sample_images(self, batch, rows: int = 4) -> torch.Tensor:
+        """Training-time pictures: per clip (first view), the ground truth, the reconstruction
+        and (LPWM) a latent-action-conditioned prediction of the last frame, for the first and
+        last frame of the window. Returns [R, C, H, W, 3] floats in [0, 1] for the trainer."""
+        was = self.training
+        self.eval()
+        x = batch.images()[:rows, :, 0]  # [R, F, 3, H, W]
+        out = self(x, deterministic=True) if not self.cfg.world.action_dim and not self.cfg.world.goal_condition \
+            and not self.cfg.world.language_dim else None
+        cols = [x[:, 0]]
+        if out is not None:
+            cols.append(out.rec[:, 0])
+            if self.dynamic and x.shape[1] > 1:
+                cols += [x[:, -1], out.rec[:, -1]]
+                roll = self.rollout(x, cond=1, horizon=x.shape[1] - 1, mode="latent_action")
+                cols.append(roll.frames[:, -1])
+        self.train(was)
+        return torch.stack(cols, 1).permute(0, 1, 3, 4, 2).clamp(0, 1)
+
     def perceptual(self, loss_cfg: LossConfig):
         if loss_cfg.recon != "vgg":
             return None
@@ -169,8 +189,17 @@ class WorldModel(nn.Module):
         return self._perceptual
 
 
-def build_model(cfg: ModelConfig) -> WorldModel:
-    """The model a config describes (cfg.kind == 'lpwm'; the DVAE baseline is not built yet)."""
+def build_model(cfg: ModelConfig) -> nn.Module:
+    """The model a config describes: model.kind "lpwm" -> `WorldModel` (with language
+    conditioning `lpwm.conditioning.model.LanguageWorldModel`, which embeds instructions and
+    keeps the padding mask); "dvae" -> the patch baseline `lpwm.baselines.dvae.DVAEWorldModel`.
+    Both have ``compute_loss(batch, loss_cfg, warmup)`` and ``rollout(...)``."""
+    if cfg.kind == "dvae":
+        from lpwm.baselines.dvae import DVAEWorldModel
+        return DVAEWorldModel(cfg)
     if cfg.kind != "lpwm":
-        raise NotImplementedError(f"model.kind={cfg.kind!r} is not implemented yet")
+        raise ValueError(f"model.kind={cfg.kind!r}: expected 'lpwm' or 'dvae'")
+    if cfg.world.language_dim > 0 and cfg.world.horizon > 1:
+        from lpwm.conditioning.model import LanguageWorldModel
+        return LanguageWorldModel(cfg)
     return WorldModel(cfg)

@@ -226,7 +226,8 @@ class Trainer:
             if train_data is None:
                 if not self.cfg.data.path:
                     raise ValueError("data.path is empty: give the data folder (--data DIR)")
-                window = self.cfg.model.world.horizon + 1
+                horizon = self.cfg.model.world.horizon
+                window = horizon + 1 if horizon > 1 else 1  # single-image DLP trains on frames
                 train_data = WindowDataset(self.cfg.data.path, "train", window)
                 if val_data is None and self.cfg.train.eval_every > 0:
                     try:
