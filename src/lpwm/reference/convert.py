@@ -113,9 +113,13 @@ def config_from_hparams(h: Mapping, source: str = "hparams") -> LpwmConfig:
                           f"paper's (false, false, 1) are not supported")
     kw = dict(h)
     kw.setdefault("cdim", h.get("ch", 3))
+    if int(h.get("timestep_horizon", 1)) <= 1:  # single-image DLP: no transformers to size
+        for k, v in (("pint_dim", 128), ("pint_ctx_layers", 1), ("pint_ctx_heads", 1),
+                     ("pint_dyn_layers", 1), ("pint_dyn_heads", 1)):
+            kw.setdefault(k, v)
     kw["img_goal_condition"] = h.get("image_goal_condition", False)
     missing = [k for k in ("image_size", "patch_size", "n_kp_prior", "n_kp_enc", "anchor_s",
-                           "learned_feature_dim", "pint_dim", "mlp_hidden_dim") if k not in h]
+                           "learned_feature_dim", "pint_dim", "mlp_hidden_dim") if k not in kw]
     if missing:
         raise ConfigError(f"{source}: missing required key(s) {missing}")
     try:
