@@ -108,6 +108,14 @@ class WorldConfig:
     language_dim: int = 0  # 0 = no language conditioning
     language_max_len: int = 32
     goal_condition: bool = False
+    # key padding mask on the language tokens (padded tokens cannot influence particle tokens);
+    # False reproduces the reference, which has no mask
+    language_padding_mask: bool = True
+    # where token embeddings of instructions come from (lpwm.conditioning.text): "minilm" (the
+    # offline default), "t5" (local weights in text_encoder_path) or "precomputed" (the dataset's
+    # text_embed, never encoded on the fly)
+    text_encoder: str = "minilm"
+    text_encoder_path: str = ""
 
     def validate(self, prefix: str) -> None:
         _positive(self, prefix, ["horizon", "dim", "ctx_layers", "ctx_heads", "dyn_layers",
@@ -122,6 +130,7 @@ class WorldConfig:
             raise ConfigError(f"{prefix}.dropout={self.dropout} must be in [0, 1)")
         _choice(self, prefix, "ctx_pool", ["none", "mean", "attn"])
         _choice(self, prefix, "pos_embed", ["adaln", "additive"])
+        _choice(self, prefix, "text_encoder", ["minilm", "t5", "precomputed"])
 
 
 @dataclass

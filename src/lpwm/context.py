@@ -1,5 +1,6 @@
 """Context module: latent inverse dynamics and latent policy on one shared causal backbone
-(paper Sec. 4.2 "Latent actions"; reference-spec 1.8, reference `DLPContext`).
+(paper Sec. 4.2 "Latent actions" and Appendix "Context"; reference-spec 1.8, reference
+`DLPContext`).
 
 One causal spatio-temporal pass over the particle tokens of F frames gives an output token h_t
 per particle (and for the background) that has seen frames 0..t. Two linear heads read it:
@@ -15,8 +16,28 @@ the per-token identity enters through AdaLN instead. The AdaLN condition of a to
 
     c = pos_p_embeddings[token] (+ action_proj(a_t)) (+ goal_proj(goal token)) (+ temporal emb.)
 
+Conditioning (paper Appendix "Action/Language/Goal image conditioning"):
+
+- global actions a_t [A]: Linear -> RMSNorm -> GELU, the same vector added to the condition of
+  every particle token of frame t;
+- language: K token embeddings -> Linear(E, D) + one shared language embedding, appended to the
+  token axis of every frame and dropped after the transformer. With
+  ``WorldConfig.language_padding_mask`` (default) padded tokens are removed from the spatial
+  attention's keys, so they cannot change any other token (the temporal attention runs per
+  token); False reproduces the reference, which has no mask (reference-spec 6.16);
+- goal image: the goal frame's tokens -> Linear -> RMSNorm -> GELU, added per particle to the
+  condition at every frame.
+
 Multi-view (V views, model batch folded as b*V + v): the V token sets of a frame are
 concatenated on the token axis, each with its view embedding, so attention spans all views.
+
+Ablations (paper Appendix "Ablation Analysis"): ``ctx_pool`` "mean"/"attn" pools the output
+tokens of a frame (all views) to one global latent action [.., 1, d_c] before the heads;
+``pos_embed="additive"`` adds the token and frame embeddings to the tokens instead of feeding
+them to AdaLN (the transformer's own AdaLN frame embedding is then frozen at zero).
+
+`LatentActionModule` holds everything above except the particle tokens, so the DVAE baseline
+(`lpwm.baselines.dvae`) reuses it with patch tokens.
 """
 from __future__ import annotations
 
@@ -28,14 +49,15 @@ from torch import nn
 
 from lpwm.config import ParticleConfig, WorldConfig
 from lpwm.nn.layers import RMSNorm
-from lpwm.nn.tokens import ParticleTokenProjection, patch_origins
+from lpwm.nn.tokens import ParticleTokenProjection, TokenPool, patch_origins, split_text
 from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
 
 
 @dataclass
 class ContextOut:
-    """Latent actions, each [B, F, M+1, d_c] (background last). Means are the deterministic
-    latent actions. ``goal_proj`` [B, 1, M+1, D] is the goal conditioning that was used."""
+    """Latent actions, each [B, F, N_a, d_c]: N_a = M+1 per-particle latent actions (background
+    last), or 1 with ``ctx_pool`` (a global latent action per frame). Means are the
+    deterministic latent actions. ``goal_proj`` [B, 1, M+1, D] is the goal conditioning used."""
 
     post_mu: torch.Tensor
     post_logvar: torch.Tensor
@@ -62,33 +84,40 @@ def split_views(x: torch.Tensor, n_views: int) -> torch.Tensor:
         b * n_views, t, vn // n_views, d)
 
 
-class ContextModule(nn.Module):
-    """Latent inverse dynamics + latent policy (module docstring).
+def additive_frame_embedding(transformer: SpatioTemporalTransformer, block_size: int, dim: int,
+                             std: float) -> nn.Parameter:
+    """For ``pos_embed="additive"``: freeze the transformer's AdaLN frame embedding at zero and
+    return a learned additive one [1, block_size, 1, D] to add to the tokens instead."""
+    with torch.no_grad():
+        transformer.pos_embed_t_embedding.zero_()
+    transformer.pos_embed_t_embedding.requires_grad_(False)
+    return nn.Parameter(std * torch.randn(1, block_size, 1, dim))
 
-    Built from `ParticleConfig` (M, d_obj, d_bg, views, patch geometry) and `WorldConfig`
-    (D = ``dim``, d_c, ``ctx_layers``/``ctx_heads``, ``horizon`` T: the backbone takes up to
-    T+1 frames; ``action_dim``, ``language_dim``/``language_max_len``, ``goal_condition``).
+
+class LatentActionModule(nn.Module):
+    """Conditioning, causal backbone and heads of the context module, on any per-view tokens.
+
+    Args:
+        world: D = ``dim``, d_c = ``context_dim``, ``ctx_layers``/``ctx_heads``, ``horizon`` T
+            (the backbone takes up to T+1 frames), ``action_dim``, ``language_dim``/
+            ``language_max_len``, ``language_padding_mask``, ``goal_condition``,
+            ``ctx_pool``, ``pos_embed``.
+        n_tokens: tokens per view and frame (M+1 for particles and background, M for patches).
+        n_views: V.
+        std: init std of the learned embeddings.
+
+    Subclasses define ``tokens(*latents) -> [B*V, F, n_tokens, D]``.
     """
 
-    def __init__(self, particles: ParticleConfig, world: WorldConfig):
+    def __init__(self, world: WorldConfig, n_tokens: int, n_views: int, std: float):
         super().__init__()
-        if world.ctx_pool != "none" or world.pos_embed != "adaln":
-            raise NotImplementedError("only per-particle latent actions (ctx_pool='none') with "
-                                      "AdaLN position embeddings (pos_embed='adaln') are built")
-        d, m, v = world.dim, particles.n_particles, particles.n_views
-        self.n_particles, self.n_views, self.context_dim = m, v, world.context_dim
+        d, v = world.dim, n_views
+        self.n_tokens, self.n_views, self.context_dim = n_tokens, v, world.context_dim
         self.language_max_len = world.language_max_len if world.language_dim > 0 else 0
-        std = particles.embed_init_std
-        self.register_buffer("particles_anchor",
-                             patch_origins(particles.image_size, particles.patch_size)[None, :m],
-                             persistent=False)  # [1, M, 2]
-        self.basic_particle_proj = ParticleTokenProjection(
-            particles.feat_dim, particles.bg_feat_dim, d, d, depth=True, obj_on=True,
-            origin=True, order="attributes", mask_init_std=0.2)
-        self.particle_embeddings = nn.Parameter(std * torch.randn(1, 1, 1, d))
-        self.bg_embeddings = nn.Parameter(std * torch.randn(1, 1, 1, d))
-        n_tokens = v * (m + 1) + self.language_max_len
-        self.pos_p_embeddings = nn.Parameter(std * torch.randn(1, 1, n_tokens, d))
+        self.use_padding_mask = world.language_padding_mask
+        self.additive = world.pos_embed == "additive"
+        self.pos_p_embeddings = nn.Parameter(
+            std * torch.randn(1, 1, v * n_tokens + self.language_max_len, d))
         self.view_embeddings = nn.Parameter(std * torch.randn(1, 1, v, 1, d)) if v > 1 else None
         self.action_proj = (nn.Sequential(nn.Linear(world.action_dim, d), RMSNorm(d), nn.GELU())
                             if world.action_dim > 0 else None)
@@ -102,8 +131,115 @@ class ContextModule(nn.Module):
         self.pte = SpatioTemporalTransformer(d, world.ctx_heads, world.ctx_layers,
                                              world.horizon + 1, d, world.dropout, causal=True,
                                              init_std=std)
+        self.frame_embeddings = (additive_frame_embedding(self.pte, world.horizon + 1, d, std)
+                                 if self.additive else None)
+        if world.ctx_pool != "none":
+            self.posterior_pool = TokenPool(world.ctx_pool, d, std)
+            self.prior_pool = TokenPool(world.ctx_pool, d, std)
+        else:
+            self.posterior_pool = self.prior_pool = None
         self.posterior_head = nn.Linear(d, 2 * world.context_dim)
         self.prior_head = nn.Linear(d, 2 * world.context_dim)
+
+    def tokens(self, *latents: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def project_goal(self, *latents: torch.Tensor) -> torch.Tensor:
+        """Goal conditioning from the goal frame's latents ([B*V, 1, ...], encoded with means):
+        [B*V, 1, n_tokens, D], reused at every step of a rollout."""
+        if self.goal_proj is None:
+            raise ValueError("built without goal conditioning (model.world.goal_condition=false)")
+        return self.goal_proj(self.tokens(*latents))
+
+    def condition(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None,
+                  lang=None, goal_proj: Optional[torch.Tensor] = None,
+                  lang_mask: Optional[torch.Tensor] = None, start: int = 0
+                  ) -> tuple[torch.Tensor, Optional[torch.Tensor], Optional[torch.Tensor]]:
+        """Per-view tokens x [B*V, F, n, D] -> (tokens, AdaLN condition, key mask) for the
+        transformer: tokens and condition [B, F, V*n (+K), D] (views merged, text tokens last;
+        the AdaLN frame embedding is added by the transformer), key mask bool [B, V*n+K] or
+        None. ``start`` is the index of the first frame (for the additive frame embedding)."""
+        c = goal_proj
+        if self.action_proj is not None and actions is not None:
+            c_a = self.action_proj(actions).unsqueeze(-2)  # [B*V, F, 1, D]
+            c = c_a if c is None else c + c_a
+        if self.n_views > 1:
+            if c is not None:
+                c = merge_views(c.expand_as(x), self.n_views)
+            x = merge_views(x, self.n_views, self.view_embeddings)
+        b, f, n_particle_tokens, d = x.shape
+        key_mask = None
+        embed, mask = split_text(lang, lang_mask)
+        if self.lang_proj is not None and embed is not None:
+            k = min(embed.shape[1], self.language_max_len)
+            # the reference keeps the first B rows when views are folded into the batch
+            lt = self.lang_proj(embed[:b, :k]).unsqueeze(1) + self.lang_pos_embed
+            x = torch.cat([x, lt.expand(-1, f, -1, -1)], dim=2)
+            if c is not None:  # text tokens get no action/goal condition
+                c = c.expand(b, f, n_particle_tokens, d)
+                c = torch.cat([c, c.new_zeros(b, f, k, d)], dim=2)
+            if mask is not None and self.use_padding_mask:
+                key_mask = torch.cat([mask.new_ones(b, n_particle_tokens, dtype=torch.bool),
+                                      mask[:b, :k].bool()], dim=1)
+        pe = self.pos_p_embeddings[:, :, :x.shape[2]]
+        if self.additive:
+            return x + pe + self.frame_embeddings[:, start:start + f], c, key_mask
+        return x, (pe if c is None else c + pe), key_mask
+
+    def decode(self, h: torch.Tensor, goal_proj: Optional[torch.Tensor] = None) -> ContextOut:
+        """Heads on transformer outputs h [B, F, V*n (+K), D] -> `ContextOut` with
+        [B*V, F, n, d_c] fields ([B*V, F, 1, d_c] with ``ctx_pool``)."""
+        h = h[:, :, :self.n_views * self.n_tokens]  # drop text tokens
+        if self.posterior_pool is not None:  # one global latent action per frame, all views
+            post = self.posterior_head(self.posterior_pool(h))
+            prior = self.prior_head(self.prior_pool(h))
+            if self.n_views > 1:
+                post = post.repeat_interleave(self.n_views, 0)
+                prior = prior.repeat_interleave(self.n_views, 0)
+        else:
+            if self.n_views > 1:
+                h = split_views(h, self.n_views)
+            post, prior = self.posterior_head(h), self.prior_head(h)
+        post_mu, post_logvar = post.chunk(2, dim=-1)
+        prior_mu, prior_logvar = prior.chunk(2, dim=-1)
+        return ContextOut(post_mu, post_logvar, prior_mu, prior_logvar, goal_proj)
+
+    def run(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None, lang=None,
+            goal_proj: Optional[torch.Tensor] = None, cache: Optional[KVCache] = None,
+            lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
+        """One causal pass over per-view tokens x [B*V, F, n, D] (`forward` of the subclasses)."""
+        x, c, key_mask = self.condition(x, actions, lang, goal_proj, lang_mask)
+        return self.decode(self.pte(x, c, cache, key_mask=key_mask), goal_proj)
+
+    def run_step(self, x: torch.Tensor, cache: KVCache, actions: Optional[torch.Tensor] = None,
+                 lang=None, goal_proj: Optional[torch.Tensor] = None,
+                 lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
+        """`run` for one new frame x [B*V, 1, n, D] after the frames held in `cache`."""
+        x, c, key_mask = self.condition(x, actions, lang, goal_proj, lang_mask, start=cache.length)
+        return self.decode(self.pte.step(x, c, cache, key_mask=key_mask), goal_proj)
+
+
+class ContextModule(LatentActionModule):
+    """Latent inverse dynamics + latent policy on particle tokens (module docstring).
+
+    Built from `ParticleConfig` (M, d_obj, d_bg, views, patch geometry) and `WorldConfig`
+    (see `LatentActionModule`).
+    """
+
+    def __init__(self, particles: ParticleConfig, world: WorldConfig):
+        super().__init__(world, particles.n_particles + 1, particles.n_views,
+                         particles.embed_init_std)
+        d, m = world.dim, particles.n_particles
+        std = particles.embed_init_std
+        self.n_particles = m
+        self.register_buffer("particles_anchor",
+                             patch_origins(particles.image_size, particles.patch_size)[None, :m],
+                             persistent=False)  # [1, M, 2]
+        self.basic_particle_proj = ParticleTokenProjection(
+            particles.feat_dim, particles.bg_feat_dim, d, d, depth=True, obj_on=True,
+            origin=True, order="attributes", mask_init_std=0.2)
+        self.particle_embeddings = nn.Parameter(std * torch.randn(1, 1, 1, d))
+        self.bg_embeddings = nn.Parameter(std * torch.randn(1, 1, 1, d))
 
     def tokens(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
                depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
@@ -121,68 +257,34 @@ class ContextModule(nn.Module):
                      depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
         """Goal conditioning from the goal frame's particles ([B, 1, M, ·], bg [B, 1, d_bg],
         encoded with means): [B, 1, M+1, D], reused at every step of a rollout."""
-        if self.goal_proj is None:
-            raise ValueError("built without goal conditioning (WorldConfig.goal_condition)")
-        return self.goal_proj(self.tokens(pos, scale, transp, depth, feat, bg))
-
-    def inputs(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-               depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor,
-               actions: Optional[torch.Tensor] = None, lang: Optional[torch.Tensor] = None,
-               goal_proj: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Transformer tokens and AdaLN condition, both [B, F, V*(M+1) (+K), D] (views merged,
-        text tokens last; the temporal embedding is added by the transformer)."""
-        x = self.tokens(pos, scale, transp, depth, feat, bg)  # [B*V, F, M+1, D]
-        c = goal_proj
-        if self.action_proj is not None and actions is not None:
-            c_a = self.action_proj(actions).unsqueeze(-2)  # [B*V, F, 1, D]
-            c = c_a if c is None else c + c_a
-        if self.n_views > 1:
-            if c is not None:
-                c = merge_views(c.expand_as(x), self.n_views)
-            x = merge_views(x, self.n_views, self.view_embeddings)
-        n_particle_tokens = x.shape[2]
-        if self.lang_proj is not None and lang is not None:
-            k = min(lang.shape[1], self.language_max_len)
-            # the reference keeps the first B rows when views are folded into the batch
-            lt = self.lang_proj(lang[:x.shape[0], :k]).unsqueeze(1) + self.lang_pos_embed
-            x = torch.cat([x, lt.expand(-1, x.shape[1], -1, -1)], dim=2)
-            if c is not None:  # text tokens get no action/goal condition
-                c = c.expand(x.shape[0], x.shape[1], n_particle_tokens, -1)
-                c = torch.cat([c, c.new_zeros(*c.shape[:2], k, c.shape[-1])], dim=2)
-        c_pe = self.pos_p_embeddings[:, :, :x.shape[2]]
-        return x, (c_pe if c is None else c + c_pe)
-
-    def decode(self, h: torch.Tensor, goal_proj: Optional[torch.Tensor] = None) -> ContextOut:
-        """Heads on transformer outputs h [B, F, V*(M+1) (+K), D] -> `ContextOut`."""
-        h = h[:, :, :self.n_views * (self.n_particles + 1)]  # drop text tokens
-        if self.n_views > 1:
-            h = split_views(h, self.n_views)
-        post_mu, post_logvar = self.posterior_head(h).chunk(2, dim=-1)
-        prior_mu, prior_logvar = self.prior_head(h).chunk(2, dim=-1)
-        return ContextOut(post_mu, post_logvar, prior_mu, prior_logvar, goal_proj)
+        return super().project_goal(pos, scale, transp, depth, feat, bg)
 
     def forward(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
                 depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor,
-                actions: Optional[torch.Tensor] = None, lang: Optional[torch.Tensor] = None,
+                actions: Optional[torch.Tensor] = None, lang=None,
                 goal_proj: Optional[torch.Tensor] = None,
-                cache: Optional[KVCache] = None) -> ContextOut:
+                cache: Optional[KVCache] = None,
+                lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
         """Latent actions for F <= T+1 frames (one causal pass).
 
         Particles as in `tokens` ([B*V, F, ...], views inner). actions: [B*V, F, action_dim]
-        (a_t acts on t -> t+1). lang: [B, K, language_dim] token embeddings, the same at every
-        frame (only the first ``language_max_len`` tokens are used). goal_proj: [B*V, 1, M+1, D]
-        from `project_goal`. cache: an empty `KVCache` to fill for `step`.
-        Returns `ContextOut` with [B*V, F, M+1, d_c] fields.
+        (a_t acts on t -> t+1). lang: [B, K, language_dim] token embeddings or a
+        `lpwm.nn.tokens.TextTokens` (embeddings + padding mask), the same at every frame (only
+        the first ``language_max_len`` tokens are used); lang_mask: bool [B, K], True = a real
+        token (overrides the TextTokens mask). goal_proj: [B*V, 1, M+1, D] from
+        `project_goal`. cache: an empty `KVCache` to fill for `step`.
+        Returns `ContextOut` with [B*V, F, M+1, d_c] fields ([B*V, F, 1, d_c] with ctx_pool).
         """
-        x, c = self.inputs(pos, scale, transp, depth, feat, bg, actions, lang, goal_proj)
-        return self.decode(self.pte(x, c, cache), goal_proj)
+        return self.run(self.tokens(pos, scale, transp, depth, feat, bg), actions, lang,
+                        goal_proj, cache, lang_mask)
 
     def step(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
              depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, cache: KVCache,
-             actions: Optional[torch.Tensor] = None, lang: Optional[torch.Tensor] = None,
-             goal_proj: Optional[torch.Tensor] = None) -> ContextOut:
+             actions: Optional[torch.Tensor] = None, lang=None,
+             goal_proj: Optional[torch.Tensor] = None,
+             lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
         """`forward` for one new frame ([B*V, 1, ...]) after the frames held in `cache`
         (a `KVCache()` to start); equals the last frame of `forward` over all frames.
         The frame index is cache.length, so rebuild the cache when a window slides."""
-        x, c = self.inputs(pos, scale, transp, depth, feat, bg, actions, lang, goal_proj)
-        return self.decode(self.pte.step(x, c, cache), goal_proj)
+        return self.run_step(self.tokens(pos, scale, transp, depth, feat, bg), cache, actions,
+                             lang, goal_proj, lang_mask)

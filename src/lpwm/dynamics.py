@@ -7,7 +7,9 @@ conditioned (AdaLN) on its own latent action:
 
     c = GELU(context_proj(z_c)) + pos_p_embeddings[token] (+ temporal embedding)
 
-and the causal spatio-temporal transformer turns frame t into the prior of frame t+1. Output
+(with ``pos_embed="additive"`` the token and frame embeddings are added to the tokens instead,
+and with ``ctx_pool`` one global latent action per frame conditions every token; paper Appendix
+"Ablation Analysis"), and the causal spatio-temporal transformer turns frame t into the prior of frame t+1. Output
 parameterisation (all absolute, not deltas):
 
 - position  mu = patch centre + max_delta * tanh(raw), with its logvar;
@@ -28,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lpwm.config import ParticleConfig, WorldConfig
-from lpwm.context import merge_views, split_views
+from lpwm.context import additive_frame_embedding, merge_views, split_views
 from lpwm.nn.layers import mlp2
 from lpwm.nn.tokens import ParticleTokenProjection, patch_origins
 from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
@@ -88,18 +90,75 @@ class DynamicsHeads(nn.Module):
                 head[-1].bias[2:].fill_(lv_bias)
 
 
-class DynamicsModule(nn.Module):
+class LatentDynamicsBase(nn.Module):
+    """The dynamics backbone on any per-view tokens: AdaLN condition from the latent actions,
+    token (and view) embeddings and the causal spatio-temporal transformer (module docstring).
+
+    Args:
+        world: D = ``dim``, d_c = ``context_dim``, ``dyn_layers``/``dyn_heads``, block size =
+            ``horizon``, ``dropout``, ``pos_embed``.
+        n_tokens: tokens per view and frame (M+1 for particles and background, M for patches).
+        n_views: V. std: init std of the learned embeddings.
+
+    Latent actions z_context [B*V, T, n, d_c] are per token; [B*V, T, 1, d_c] (``ctx_pool``) is
+    one global latent action per frame, broadcast to every token.
+    """
+
+    def __init__(self, world: WorldConfig, n_tokens: int, n_views: int, std: float):
+        super().__init__()
+        d, v = world.dim, n_views
+        self.n_tokens, self.n_views = n_tokens, v
+        self.additive = world.pos_embed == "additive"
+        self.context_proj = nn.Linear(world.context_dim, d)
+        self.pos_p_embeddings = nn.Parameter(std * torch.randn(1, v * n_tokens, 1, d))
+        self.view_embeddings = nn.Parameter(std * torch.randn(1, v, 1, 1, d)) if v > 1 else None
+        self.transformer = SpatioTemporalTransformer(d, world.dyn_heads, world.dyn_layers,
+                                                     world.horizon, d, world.dropout,
+                                                     causal=True, init_std=std)
+        self.frame_embeddings = (additive_frame_embedding(self.transformer, world.horizon, d, std)
+                                 if self.additive else None)
+
+    def condition(self, x: torch.Tensor, z_context: torch.Tensor, start: int = 0
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-view tokens x [B*V, T, n, D] and latent actions [B*V, T, n or 1, d_c] -> tokens
+        and AdaLN condition, both [B, T, V*n, D] (views merged; the AdaLN frame embedding is
+        added by the transformer). ``start``: index of the first frame (additive mode)."""
+        c = F.gelu(self.context_proj(z_context))
+        if c.shape[-2] != x.shape[-2]:  # a global latent action: the same for every token
+            c = c.expand(-1, -1, x.shape[-2], -1)
+        if self.n_views > 1:
+            x = merge_views(x, self.n_views, self.view_embeddings.transpose(1, 2))
+            c = merge_views(c, self.n_views)
+        pe = self.pos_p_embeddings.transpose(1, 2)
+        if self.additive:
+            return x + pe + self.frame_embeddings[:, start:start + x.shape[1]], c
+        return x, c + pe
+
+    def backbone(self, x: torch.Tensor, z_context: torch.Tensor,
+                 cache: Optional[KVCache] = None) -> torch.Tensor:
+        """Teacher-forced pass: [B*V, T, n, D] tokens -> [B*V, T, n, D] outputs (views split)."""
+        h = self.transformer(*self.condition(x, z_context), cache)
+        return split_views(h, self.n_views) if self.n_views > 1 else h
+
+    def backbone_step(self, x: torch.Tensor, z_context: torch.Tensor,
+                      cache: KVCache) -> torch.Tensor:
+        """`backbone` for one new frame [B*V, 1, n, D] after the frames held in `cache`."""
+        h = self.transformer.step(*self.condition(x, z_context, start=cache.length), cache)
+        return split_views(h, self.n_views) if self.n_views > 1 else h
+
+
+class DynamicsModule(LatentDynamicsBase):
     """Particle dynamics prior (module docstring).
 
     Built from `ParticleConfig` (M, d_obj, d_bg, views, patch geometry, r_min/r_max) and
-    `WorldConfig` (D = ``dim``, d_c, ``dyn_layers``/``dyn_heads``, block size = ``horizon``).
+    `WorldConfig` (see `LatentDynamicsBase`, plus ``predict_delta``).
     """
 
     def __init__(self, particles: ParticleConfig, world: WorldConfig, max_delta: float = 1.0):
-        super().__init__()
-        d, m, v = world.dim, particles.n_particles, particles.n_views
-        std = particles.embed_init_std
-        self.n_particles, self.n_views, self.max_delta = m, v, max_delta
+        m, std = particles.n_particles, particles.embed_init_std
+        super().__init__(world, m + 1, particles.n_views, std)
+        d = world.dim
+        self.n_particles, self.max_delta = m, max_delta
         self.predict_delta = world.predict_delta
         self.log_r_min = math.log(particles.obj_on_min)
         self.log_r_max = math.log(particles.obj_on_max)
@@ -112,29 +171,23 @@ class DynamicsModule(nn.Module):
                                               order="features", mask_init_std=std)
         self.particle_embedding = nn.Parameter(std * torch.randn(1, 1, d))
         self.bg_embedding = nn.Parameter(std * torch.randn(1, d))
-        self.context_proj = nn.Linear(world.context_dim, d)
-        self.pos_p_embeddings = nn.Parameter(std * torch.randn(1, v * (m + 1), 1, d))
-        self.view_embeddings = nn.Parameter(std * torch.randn(1, v, 1, 1, d)) if v > 1 else None
-        self.transformer = SpatioTemporalTransformer(d, world.dyn_heads, world.dyn_layers,
-                                                     world.horizon, d, world.dropout,
-                                                     causal=True, init_std=std)
         self.heads = DynamicsHeads(d, d, particles.feat_dim, particles.bg_feat_dim,
                                    particles.anchor_s)
+
+    def particle_tokens(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
+                        depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
+        """Per-view tokens [B*V, T, M+1, D] (background last); shapes as in `forward`."""
+        fg = self.tokens(pos, scale, feat, transp=transp, depth=depth,
+                         origin=self.particles_anchor) + self.particle_embedding
+        bgt = self.tokens.project_bg(bg) + self.bg_embedding
+        return torch.cat([fg, bgt.unsqueeze(-2)], dim=-2)
 
     def inputs(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
                depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, z_context: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Tokens and AdaLN condition, both [B, T, V*(M+1), D] (views merged; the temporal
         embedding is added by the transformer). Shapes as in `forward`."""
-        fg = self.tokens(pos, scale, feat, transp=transp, depth=depth,
-                         origin=self.particles_anchor) + self.particle_embedding
-        bgt = self.tokens.project_bg(bg) + self.bg_embedding
-        x = torch.cat([fg, bgt.unsqueeze(-2)], dim=-2)  # [B*V, T, M+1, D]
-        c = F.gelu(self.context_proj(z_context))
-        if self.n_views > 1:
-            x = merge_views(x, self.n_views, self.view_embeddings.transpose(1, 2))
-            c = merge_views(c, self.n_views)
-        return x, c + self.pos_p_embeddings.transpose(1, 2)
+        return self.condition(self.particle_tokens(pos, scale, transp, depth, feat, bg), z_context)
 
     def decode(self, h: torch.Tensor, pos: Optional[torch.Tensor] = None) -> DynamicsOut:
         """Heads on transformer outputs h [B*V, T, M+1, D] (views split). ``pos`` (the input
@@ -159,15 +212,12 @@ class DynamicsModule(nn.Module):
         """Teacher-forced prior: frames 0..T-1 in, predictions for frames 1..T out.
 
         pos, scale: [B*V, T, M, 2]; transp, depth: [B*V, T, M, 1]; feat: [B*V, T, M, d_obj];
-        bg: [B*V, T, d_bg]; z_context: [B*V, T, M+1, d_c], index j = the latent action j -> j+1.
-        T <= horizon. cache: an empty `KVCache` to fill for `step`.
-        Returns `DynamicsOut` whose index j is the prior of frame j+1.
+        bg: [B*V, T, d_bg]; z_context: [B*V, T, M+1, d_c] (or [B*V, T, 1, d_c], a global latent
+        action), index j = the latent action j -> j+1. T <= horizon. cache: an empty `KVCache`
+        to fill for `step`. Returns `DynamicsOut` whose index j is the prior of frame j+1.
         """
-        x, c = self.inputs(pos, scale, transp, depth, feat, bg, z_context)
-        h = self.transformer(x, c, cache)
-        if self.n_views > 1:
-            h = split_views(h, self.n_views)
-        return self.decode(h, pos)
+        x = self.particle_tokens(pos, scale, transp, depth, feat, bg)
+        return self.decode(self.backbone(x, z_context, cache), pos)
 
     def step(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
              depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, z_context: torch.Tensor,
@@ -176,8 +226,5 @@ class DynamicsModule(nn.Module):
         (a `KVCache()` to start): the prior of the following frame, equal to the last index of
         `forward` over all frames. When the window slides, rebuild the cache with
         `forward(..., cache=KVCache())` on the new window (the temporal embedding is absolute)."""
-        x, c = self.inputs(pos, scale, transp, depth, feat, bg, z_context)
-        h = self.transformer.step(x, c, cache)
-        if self.n_views > 1:
-            h = split_views(h, self.n_views)
-        return self.decode(h, pos)
+        x = self.particle_tokens(pos, scale, transp, depth, feat, bg)
+        return self.decode(self.backbone_step(x, z_context, cache), pos)

@@ -31,6 +31,7 @@ particle's patch centre followed by the particle's offset from it.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
 import torch
@@ -138,3 +139,65 @@ class ParticleTokenProjection(nn.Module):
         if self.bg_projection is None:
             raise ValueError("this projection was built without a background (bg_feat_dim=0)")
         return self.bg_projection(bg)
+
+
+@dataclass
+class TextTokens:
+    """Token embeddings of B instructions: ``embed`` float [B, K, E] and ``mask`` bool [B, K]
+    (True = a real token, False = padding; None = every token is real).
+
+    The context module takes it wherever it takes ``lang`` (paper Appendix "Language
+    conditioning"); `lpwm.conditioning.text` encoders return it. ``float``/``to`` mirror the
+    tensor methods so that it can travel in `lpwm.types.Batch.text_embed`.
+    """
+
+    embed: torch.Tensor
+    mask: Optional[torch.Tensor] = None
+
+    @property
+    def shape(self) -> torch.Size:
+        return self.embed.shape
+
+    def float(self) -> "TextTokens":
+        return TextTokens(self.embed.float(), self.mask)
+
+    def to(self, *args, **kwargs) -> "TextTokens":
+        embed = self.embed.to(*args, **kwargs)
+        mask = None if self.mask is None else self.mask.to(embed.device)
+        return TextTokens(embed, mask)
+
+
+def split_text(lang, lang_mask: Optional[torch.Tensor] = None
+               ) -> tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """(embed [B, K, E], mask [B, K] bool or None) from a tensor, a `TextTokens` or None; an
+    explicit ``lang_mask`` wins over the one a `TextTokens` carries."""
+    if lang is None:
+        return None, None
+    if isinstance(lang, TextTokens):
+        return lang.embed, (lang.mask if lang_mask is None else lang_mask)
+    return lang, lang_mask
+
+
+class TokenPool(nn.Module):
+    """Pool the N tokens of a frame to one (the paper's global-latent-action ablation,
+    Appendix "Ablation Analysis"): x [..., N, D] -> [..., 1, D].
+
+    mode "mean": the average token. mode "attn": attention pooling with one learned query,
+    w = softmax_n(<W_k x_n, q> / sqrt(D)), pooled = sum_n w_n x_n.
+    """
+
+    def __init__(self, mode: str, dim: int, init_std: float = 0.02):
+        super().__init__()
+        if mode not in ("mean", "attn"):
+            raise ValueError(f"TokenPool mode={mode!r}: expected 'mean' or 'attn'")
+        self.mode = mode
+        if mode == "attn":
+            self.query = nn.Parameter(init_std * torch.randn(dim))
+            self.key = nn.Linear(dim, dim, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.mode == "mean":
+            return x.mean(dim=-2, keepdim=True)
+        logits = self.key(x) @ self.query / x.shape[-1] ** 0.5  # [..., N]
+        w = torch.softmax(logits, dim=-1).unsqueeze(-1)
+        return (w * x).sum(dim=-2, keepdim=True)

@@ -23,6 +23,11 @@ of every layer; `step(x_new, c_new, cache)` then runs one new frame against it (
 which equals the full causal pass over the longer sequence. The temporal embedding is absolute,
 so a cache is only valid while the window keeps its start: once a sliding window shifts, run
 `forward` on the new window to rebuild it.
+
+Padding: `key_mask` [B, N] (True = a real token) removes padded tokens (the language tokens past
+an instruction's end) from the keys of the spatial attention. That is the only place where tokens
+mix (the temporal attention runs per token, AdaLN and the MLPs per token), so a padded token can
+then never influence a real one; its own output is meaningless and must be discarded.
 """
 from __future__ import annotations
 
@@ -61,18 +66,21 @@ class Attention(nn.Module):
 
     def forward(self, x: torch.Tensor, causal: bool = False,
                 past: Optional[tuple[torch.Tensor, torch.Tensor]] = None,
+                key_mask: Optional[torch.Tensor] = None,
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Returns (out [S, L, D], k, v) with k, v [S, H, L, hd] of x alone.
 
         past: keys/values [S, H, L_past, hd] of earlier positions that every query may attend
         to (the cached history of a causal sequence); `causal` masks within x only, so it
         must be False when x is a single new position.
+        key_mask: bool [S, L], True where a key may be attended to (no past, not causal).
         """
         q, k, v = self._split(self.query(x)), self._split(self.key(x)), self._split(self.value(x))
         k_all, v_all = k, v
         if past is not None:
             k_all, v_all = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
-        y = F.scaled_dot_product_attention(q, k_all, v_all, is_causal=causal,
+        mask = None if key_mask is None else key_mask[:, None, None, :]  # [S, 1, 1, L]
+        y = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask, is_causal=causal,
                                            dropout_p=self.dropout if self.training else 0.0)
         s, _, n, hd = y.shape
         y = y.transpose(1, 2).reshape(s, n, self.heads * hd)
@@ -112,11 +120,13 @@ class AdaLNBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, c: torch.Tensor,
                 past: Optional[tuple[torch.Tensor, torch.Tensor]] = None,
+                key_mask: Optional[torch.Tensor] = None,
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns (x_out, k, v); k, v are this block's attention keys/values of x."""
+        """Returns (x_out, k, v); k, v are this block's attention keys/values of x.
+        key_mask: bool [S, L] (True = may be attended to), see `Attention`."""
         scale_a, scale_b, shift_a, shift_b, gate_a, gate_b = self.c_proj(c).chunk(6, dim=-1)
         h, k, v = self.attn((1 + scale_a) * self.ln1(x) + shift_a,
-                            causal=self.causal and past is None, past=past)
+                            causal=self.causal and past is None, past=past, key_mask=key_mask)
         x = x + gate_a * h
         x = x + gate_b * self.mlp((1 + scale_b) * self.ln2(x) + shift_b)
         return x, k, v
@@ -164,13 +174,18 @@ class SpatioTemporalBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, c: torch.Tensor,
                 past: Optional[tuple[torch.Tensor, torch.Tensor]] = None,
+                key_mask: Optional[torch.Tensor] = None,
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x, c: [B, T, N, D]; past: temporal keys/values [B*N, H, t, hd] of earlier frames.
+        """x, c: [B, T, N, D]; past: temporal keys/values [B*N, H, t, hd] of earlier frames;
+        key_mask: bool [B, N], True = a real token (spatial attention only, module docstring).
 
         Returns (x_out [B, T, N, D], k, v) with k, v the temporal keys/values of these T frames.
         """
         b, t, n, d = x.shape
-        x = self.spatio_block(x.reshape(b * t, n, d), c.reshape(b * t, n, d))[0].view(b, t, n, d)
+        if key_mask is not None:
+            key_mask = key_mask[:, None].expand(b, t, n).reshape(b * t, n)
+        x = self.spatio_block(x.reshape(b * t, n, d), c.reshape(b * t, n, d),
+                              key_mask=key_mask)[0].view(b, t, n, d)
         xt = x.transpose(1, 2).reshape(b * n, t, d)
         ct = c.transpose(1, 2).reshape(b * n, t, d)
         xt, k, v = self.temp_block(xt, ct, past=past)
@@ -210,28 +225,31 @@ class SpatioTemporalTransformer(nn.Module):
         return cond.expand_as(x)
 
     def forward(self, x: torch.Tensor, c: Optional[torch.Tensor] = None,
-                cache: Optional[KVCache] = None) -> torch.Tensor:
+                cache: Optional[KVCache] = None,
+                key_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
         """x: [B, T, N, D]; c: None or broadcastable to [B, T, N, D] (without the temporal
         embedding, which is added here). Returns [B, T, N, out_dim].
 
         cache: an empty `KVCache` to fill with the temporal keys/values of these T frames, so
-        that `step` can continue the sequence.
+        that `step` can continue the sequence. key_mask: bool [B, N], True = a real token
+        (padded tokens are left out of the spatial attention's keys; module docstring).
         """
         if cache is not None and cache.length:
             raise ValueError("forward() fills an empty cache; use step() to extend one")
         cond = self._condition(x, c, 0)
         for block in self.blocks:
-            x, k, v = block(x, cond)
+            x, k, v = block(x, cond, key_mask=key_mask)
             if cache is not None:
                 cache.keys.append(k)
                 cache.values.append(v)
         return self.head(x, cond)
 
     def step(self, x_new: torch.Tensor, c_new: Optional[torch.Tensor],
-             cache: KVCache) -> torch.Tensor:
+             cache: KVCache, key_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Run one new frame after the frames in `cache` and append its keys/values.
 
-        x_new: [B, 1, N, D]; c_new: None or broadcastable to it (frame index = cache.length).
+        x_new: [B, 1, N, D]; c_new: None or broadcastable to it (frame index = cache.length);
+        key_mask as in `forward`.
         Returns [B, 1, N, out_dim], equal to the last frame of `forward` over all frames.
         An empty cache starts a new sequence.
         """
@@ -244,7 +262,7 @@ class SpatioTemporalTransformer(nn.Module):
         x = x_new
         for i, block in enumerate(self.blocks):
             past = (cache.keys[i], cache.values[i]) if start else None
-            x, k, v = block(x, cond, past=past)
+            x, k, v = block(x, cond, past=past, key_mask=key_mask)
             if start:
                 cache.keys[i] = torch.cat([cache.keys[i], k], dim=2)
                 cache.values[i] = torch.cat([cache.values[i], v], dim=2)

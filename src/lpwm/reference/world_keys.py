@@ -8,6 +8,7 @@ Leaf names are kept, so the map is mostly a prefix map:
 | `ctx_module.<name>` | `ContextModule.<name>` (same names) |
 | `ctx_module.posterior_decoder.context_head.1.*` | `posterior_head.*` (index 0: identity pool) |
 | `ctx_module.prior_decoder.context_head.1.*` | `prior_head.*` |
+| `ctx_module.{posterior,prior}_decoder.context_head.0.*` | `{posterior,prior}_pool.*` (pooling ablation; no fixture checks the leaf names) |
 | `dyn_module.particle_projection.bg_features_projection.*` | `tokens.bg_projection.*` |
 | `dyn_module.particle_projection.{particle,bg}_embedding` | `{particle,bg}_embedding` |
 | `dyn_module.particle_projection.*` | `tokens.*` |
@@ -28,7 +29,9 @@ import torch
 from lpwm.config import ParticleConfig, WorldConfig
 
 _CTX_RENAMES = (("posterior_decoder.context_head.1.", "posterior_head."),
-                ("prior_decoder.context_head.1.", "prior_head."))
+                ("prior_decoder.context_head.1.", "prior_head."),
+                ("posterior_decoder.context_head.0.", "posterior_pool."),
+                ("prior_decoder.context_head.0.", "prior_pool."))
 _DYN_RENAMES = (("particle_projection.bg_features_projection.", "tokens.bg_projection."),
                 ("particle_projection.particle_embedding", "particle_embedding"),
                 ("particle_projection.bg_embedding", "bg_embedding"),
@@ -111,5 +114,6 @@ def configs_from_model_kwargs(kw: Mapping) -> tuple[ParticleConfig, WorldConfig]
         action_dim=kw.get("action_dim", 0) if kw.get("action_condition") else 0,
         language_dim=kw.get("language_embed_dim", 0) if kw.get("language_condition") else 0,
         language_max_len=kw.get("language_max_len", 64),
-        goal_condition=bool(kw.get("img_goal_condition", False)))
+        goal_condition=bool(kw.get("img_goal_condition", False)),
+        language_padding_mask=False, text_encoder="precomputed")  # the reference: no mask
     return particles, world
