@@ -1,0 +1,242 @@
+"""`lpwm policy`: train the mapping network or the GCBC baseline, and evaluate policies in
+closed loop.
+
+    lpwm policy train runs/pusher --data data/pusher --out policies/pusher
+    lpwm policy train-gcbc --data data/pusher --out policies/pusher-gcbc
+    lpwm policy eval policies/pusher --env pusher --episodes 20 --seeds 0 1 2 --out eval.json
+    lpwm policy eval --baseline random --env pusher --episodes 20 --seeds 0 1 2
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+EXAMPLES = """examples:
+  lpwm policy train runs/pusher --data data/pusher --out policies/pusher --steps 2000
+  lpwm policy train-gcbc --data data/pusher --out policies/gcbc --steps 5000
+  lpwm policy eval policies/pusher --env pusher --episodes 20 --seeds 0 1 2 --out out/lpwm.json
+  lpwm policy eval policies/gcbc --baseline gcbc --env pusher --episodes 20 --seeds 0 1 2
+  lpwm policy eval --baseline random --env pusher --episodes 20 --env-opt image_size=32
+"""
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:1")
+    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (torch.set_num_threads)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _training(p: argparse.ArgumentParser, steps: int, batch: int) -> None:
+    p.add_argument("--data", type=Path, required=True, metavar="DIR", help="dataset folder (video, actions, goals)")
+    p.add_argument("--out", type=Path, required=True, metavar="POLICY", help="policy folder to write")
+    p.add_argument("--steps", type=int, default=steps)
+    p.add_argument("--batch-size", type=int, default=batch)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--loss", choices=("l1", "mse"), default="l1")
+    p.add_argument("--split", default="train")
+    p.add_argument("--val-split", default="val", help="validation split ('' for none)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=500, metavar="N",
+                   help="validate and update the policy folder every N steps")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing policy in --out")
+    _common(p)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    top = subparsers.add_parser(
+        "policy", help="policies from a trained LPWM: mapping network, GCBC baseline, evaluation",
+        description="Goal-conditioned imitation with a pre-trained LPWM (paper Sec. 5.2).",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = top.add_subparsers(dest="policy_command", metavar="ACTION")
+    top.set_defaults(func=lambda args: (top.print_help(), 2)[1])
+
+    t = sub.add_parser("train", help="train the mapping network on a frozen LPWM",
+                       description="Latent actions of a frozen LPWM -> real actions (L1).")
+    t.add_argument("checkpoint", type=Path, metavar="CHECKPOINT",
+                   help="an `lpwm train` run folder or checkpoint folder (a goal-conditioned LPWM)")
+    t.add_argument("--which", default="last", choices=("last", "best_elbo", "best_lpips"),
+                   help="checkpoint slot of a run folder")
+    _training(t, steps=2000, batch=256)
+    t.add_argument("--dim", type=int, default=128, help="mapping transformer width D")
+    t.add_argument("--layers", type=int, default=2)
+    t.add_argument("--heads", type=int, default=4)
+    t.add_argument("--dropout", type=float, default=0.0)
+    t.add_argument("--no-token-embed", action="store_true",
+                   help="no learned per-particle-index embedding (plain attention pooling)")
+    t.add_argument("--window-stride", type=int, default=1, metavar="S",
+                   help="use every S-th window offset when computing latent actions")
+    t.set_defaults(func=run_train)
+
+    g = sub.add_parser("train-gcbc", help="train the goal-conditioned behaviour-cloning baseline")
+    _training(g, steps=5000, batch=64)
+    g.add_argument("--goal", choices=("episode", "future"), default="episode",
+                   help="goal image: the episode's stored goal, or a later frame (hindsight)")
+    g.add_argument("--max-goal-dist", type=int, metavar="N", help="with --goal future: at most N frames ahead")
+    g.add_argument("--no-augment", action="store_true", help="no random-shift augmentation")
+    g.set_defaults(func=run_train_gcbc)
+
+    e = sub.add_parser("eval", help="closed-loop success rates in an environment",
+                       description="Success rate per task over EPISODES episodes per task and seed; "
+                                   "writes a JSON report.")
+    e.add_argument("policy", type=Path, nargs="?", metavar="POLICY",
+                   help="policy folder (optional with --baseline random/expert, where it only "
+                        "sets the image size and views)")
+    e.add_argument("--env", required=True, help="lpwm/Pusher-v0 (pusher), or an OGBench visual task "
+                                                "(cube, scene, visual-cube-single-v0, ...)")
+    e.add_argument("--episodes", type=int, required=True, help="episodes per task and seed")
+    e.add_argument("--seeds", type=int, nargs="+", default=[0], help="evaluation seeds")
+    e.add_argument("--tasks", nargs="+", help="only these tasks (pusher: objects=N; OGBench: task1 ...)")
+    e.add_argument("--baseline", choices=("random", "gcbc", "expert"),
+                   help="random actions; POLICY is a GCBC policy (checked); or the pusher's "
+                        "scripted expert (reads the simulator state; an upper reference)")
+    e.add_argument("--max-steps", type=int, metavar="N", help="cut episodes after N steps")
+    e.add_argument("--env-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="environment keyword argument, value parsed as JSON (repeatable)")
+    e.add_argument("--out", type=Path, metavar="JSON", help="report file (default: POLICY/eval-ENV.json, "
+                                                            "or eval-BASELINE-ENV.json here)")
+    c = e.add_argument_group("LPWM controller")
+    c.add_argument("--horizon", type=int, metavar="K", help="actions per plan (default T+1-history)")
+    c.add_argument("--execute", type=int, metavar="E", help="actions executed per plan (default K)")
+    c.add_argument("--history", type=int, default=2, help="real frames conditioning each rollout")
+    c.add_argument("--candidates", type=int, default=1, help="sampled plans per step, best kept")
+    c.add_argument("--mean", action="store_true", help="latent-policy means instead of samples")
+    c.add_argument("--latent", choices=("inverse", "policy"), default="inverse",
+                   help="map the inverse head's latents on the imagined particles (paper) or the "
+                        "policy's samples")
+    c.add_argument("--score", choices=("particles", "pixels"), default="particles",
+                   help="how candidates are ranked against the goal")
+    _common(e)
+    e.set_defaults(func=run_eval)
+
+
+def _setup(args) -> None:
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
+def _mapping_overrides(args) -> dict:
+    return {"dim": args.dim, "layers": args.layers, "heads": args.heads, "dropout": args.dropout,
+            "token_embed": not args.no_token_embed}
+
+
+def run_train(args) -> int:
+    from lpwm.policy.mapping import check_world_model, train_mapping
+    from lpwm.train.checkpoint import CheckpointError, find_checkpoint, load_model
+
+    _setup(args)
+    if not args.data.is_dir():
+        raise ValueError(f"--data {args.data}: no such folder")
+    try:
+        path = find_checkpoint(args.checkpoint, args.which)
+        world, cfg = load_model(path, device="cpu")
+    except CheckpointError as e:
+        raise ValueError(str(e)) from e
+    check_world_model(world)
+    if not cfg.model.world.goal_condition:
+        print("note: the world model is not goal-conditioned; the controller will then steer "
+              "towards goals only by choosing among candidate plans", file=sys.stderr)
+    r = train_mapping(world, cfg, args.data, args.out, steps=args.steps, batch_size=args.batch_size,
+                      lr=args.lr, weight_decay=args.weight_decay, mapping=_mapping_overrides(args),
+                      loss=args.loss, split=args.split, val_split=args.val_split or None,
+                      window_stride=args.window_stride, seed=args.seed, device=args.device,
+                      ckpt_every=args.ckpt_every, progress=not args.no_progress,
+                      overwrite=args.overwrite,
+                      world_source={"checkpoint": str(Path(path).resolve())})
+    val = f", val {r.val_loss:.4f}" if r.val_loss is not None else ""
+    print(f"mapping network: {r.steps} steps, train {args.loss} {r.train_loss:.4f}{val}; policy in {args.out}")
+    return 0
+
+
+def run_train_gcbc(args) -> int:
+    from lpwm.policy.gcbc import train_gcbc
+
+    _setup(args)
+    if not args.data.is_dir():
+        raise ValueError(f"--data {args.data}: no such folder")
+    r = train_gcbc(args.data, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                   weight_decay=args.weight_decay, loss=args.loss, goal=args.goal,
+                   max_goal_dist=args.max_goal_dist, augment=not args.no_augment, split=args.split,
+                   val_split=args.val_split or None, seed=args.seed, device=args.device,
+                   ckpt_every=args.ckpt_every, progress=not args.no_progress, overwrite=args.overwrite)
+    val = f", val {r.val_loss:.4f}" if r.val_loss is not None else ""
+    print(f"gcbc: {r.steps} steps, train {args.loss} {r.train_loss:.4f}{val}; policy in {args.out}")
+    return 0
+
+
+def _env_kwargs(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--env-opt {item!r}: expected KEY=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def build_policy(args):
+    """(policy object or "random", description dict) for `lpwm policy eval`."""
+    from lpwm.policy.loop import resolve_device
+    from lpwm.policy.store import read_policy_meta
+
+    device = resolve_device(args.device)
+    if args.baseline in ("random", "expert"):
+        desc = {"kind": args.baseline}
+        if args.policy is not None:
+            meta = read_policy_meta(args.policy)
+            desc.update(image_size=meta["image_size"], n_views=meta["n_views"])
+        return args.baseline, desc
+    if args.policy is None:
+        raise ValueError("give POLICY (a policy folder), or --baseline random")
+    meta = read_policy_meta(args.policy)
+    desc = {"kind": meta["kind"], "path": str(args.policy.resolve()), "train": {
+        k: meta["train"].get(k) for k in ("step", "train_loss", "val_loss")}}
+    if args.baseline == "gcbc" or meta["kind"] == "gcbc":
+        from lpwm.policy.gcbc import GCBCPolicy
+
+        if meta["kind"] != "gcbc":
+            raise ValueError(f"--baseline gcbc: {args.policy} holds a {meta['kind']!r} policy, not "
+                             "a GCBC one (train it with `lpwm policy train-gcbc`)")
+        return GCBCPolicy.load(args.policy, device), desc
+    from lpwm.policy.controller import ControllerConfig, LPWMController
+    from lpwm.policy.mapping import load_lpwm_policy
+
+    world, mapping, _ = load_lpwm_policy(args.policy, device)
+    ccfg = ControllerConfig(horizon=args.horizon, execute=args.execute, history=args.history,
+                            candidates=args.candidates, sample=not args.mean, latent=args.latent,
+                            score=args.score)
+    ctrl = LPWMController(world, mapping, ccfg, device=device)
+    desc["controller"] = dataclasses.asdict(ctrl.cfg)
+    return ctrl, desc
+
+
+def run_eval(args) -> int:
+    from lpwm.policy.evaluate import evaluate, format_report, write_report
+
+    _setup(args)
+    policy, desc = build_policy(args)
+    env_kwargs = _env_kwargs(args.env_opt)
+    if isinstance(policy, str):  # random/expert: the environment as POLICY's policy sees it
+        for key, kw in (("image_size", "image_size"), ("n_views", "views")):
+            if key in desc and args.env in ("pusher", "lpwm/Pusher-v0", "Pusher-v0"):
+                env_kwargs.setdefault(kw, desc[key])
+    report = evaluate(policy, args.env, args.episodes, seeds=args.seeds, tasks=args.tasks,
+                      max_steps=args.max_steps, env_kwargs=env_kwargs,
+                      progress=not args.no_progress, describe=desc)
+    safe_env = args.env.replace("/", "_")
+    out = args.out
+    if out is None:
+        out = (args.policy / f"eval-{safe_env}.json" if args.policy is not None and not isinstance(policy, str)
+               else Path(f"eval-{desc['kind']}-{safe_env}.json"))
+    write_report(report, out)
+    print(format_report(report))
+    print(f"report: {out}")
+    return 0

@@ -1,0 +1,346 @@
+"""From latent actions to real actions: the mapping network of the paper's imitation learning
+(Sec. 5.2 "Imitation Learning with Pre-trained LPWM" and Appendix "Policy Learning with Latent
+Particle World Models"; reference-spec 1.11).
+
+A frozen, pre-trained LPWM encodes a video; its latent inverse-dynamics head gives one latent
+action per particle and transition, z_c^t [M+1, d_c] (M foreground particles, then the
+background). The mapping network m_w
+
+1. projects each latent action to the inner width D (and adds a learned per-token embedding,
+   see `MappingConfig.token_embed`),
+2. appends a learned [ACT] token at every timestep: tokens [B, T, M+2, D],
+3. runs a compact two-layer transformer over the tokens of each timestep (attention pooling
+   over the particles; timesteps are independent),
+4. regresses the global action from the [ACT] output: a_hat_t = m_w([z_c^t, ACT])_{M+1, t},
+
+trained with the L1 loss ||a_t - a_hat_t||_1 on (video, action) pairs. With V camera views the
+V*(M+1) latent actions of a timestep are one token set (views major), plus [ACT].
+
+    world, cfg = load_model("runs/pusher")                       # frozen goal-conditioned LPWM
+    result = train_mapping(world, cfg, "data/pusher", "policies/pusher", steps=2000)
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from lpwm.nn.layers import RMSNorm
+from lpwm.nn.transformer import Attention, Mlp
+from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
+from lpwm.policy.store import check_new_folder, load_policy, save_policy
+
+STATE_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")  # ContextModule order
+
+
+# ------------------------------------------------------------------------------------- network
+
+
+@dataclass
+class MappingConfig:
+    """The mapping network m_w. n_tokens = V*(M+1) latent actions per timestep of d_c =
+    context_dim values each; action_dim A. token_embed adds a learned embedding per token
+    index: LPWM particle m keeps its patch anchor m, so the index says where a particle lives
+    (the paper does not say whether its network has one; `token_embed=False` is the plain
+    permutation-invariant attention pooling)."""
+
+    context_dim: int
+    n_tokens: int
+    action_dim: int
+    dim: int = 128
+    layers: int = 2
+    heads: int = 4
+    dropout: float = 0.0
+    token_embed: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "MappingConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"mapping config: unknown key(s) {', '.join(unknown)}")
+        return cls(**d)
+
+
+class PoolingBlock(nn.Module):
+    """Pre-norm self-attention + MLP block over the tokens of one timestep: x [S, N, D]."""
+
+    def __init__(self, dim: int, heads: int, dropout: float):
+        super().__init__()
+        self.norm_1 = RMSNorm(dim)
+        self.attn = Attention(dim, heads, dropout)
+        self.norm_2 = RMSNorm(dim)
+        self.mlp = Mlp(dim, dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm_1(x))[0]
+        return x + self.mlp(self.norm_2(x))
+
+
+class MappingNetwork(nn.Module):
+    """Latent actions [B, T, N, d_c] (N = V*(M+1)) -> global actions [B, T, A]."""
+
+    def __init__(self, cfg: MappingConfig):
+        super().__init__()
+        if cfg.dim % cfg.heads:
+            raise ValueError(f"mapping dim={cfg.dim} must be divisible by heads={cfg.heads}")
+        self.cfg = cfg
+        self.in_proj = nn.Linear(cfg.context_dim, cfg.dim)
+        self.token_embed = (nn.Parameter(0.02 * torch.randn(1, cfg.n_tokens, cfg.dim))
+                            if cfg.token_embed else None)
+        self.act_token = nn.Parameter(0.02 * torch.randn(1, 1, cfg.dim))
+        self.blocks = nn.ModuleList(PoolingBlock(cfg.dim, cfg.heads, cfg.dropout)
+                                    for _ in range(cfg.layers))
+        self.norm = RMSNorm(cfg.dim)
+        self.head = nn.Linear(cfg.dim, cfg.action_dim)
+
+    def tokens(self, z: torch.Tensor) -> torch.Tensor:
+        """z [B, T, N, d_c] -> transformer input [B, T, N+1, D] ([ACT] last)."""
+        b, t, n, d = z.shape
+        if (n, d) != (self.cfg.n_tokens, self.cfg.context_dim):
+            raise ValueError(f"mapping network built for {self.cfg.n_tokens} latent actions of "
+                             f"{self.cfg.context_dim} values per timestep, got [.., {n}, {d}]")
+        x = self.in_proj(z)
+        if self.token_embed is not None:
+            x = x + self.token_embed
+        act = self.act_token.expand(b * t, 1, -1).reshape(b, t, 1, -1)
+        return torch.cat([x, act], dim=2)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        b, t = z.shape[:2]
+        x = self.tokens(z).flatten(0, 1)  # [B*T, N+1, D]: attention pools within a timestep
+        for block in self.blocks:
+            x = block(x)
+        return self.head(self.norm(x[:, -1])).view(b, t, -1)
+
+
+# ------------------------------------------------------------------------- frozen LPWM helpers
+
+
+def check_world_model(model) -> None:
+    """Refuse world models whose latent actions cannot stand in for real actions."""
+    w = model.cfg.world
+    if not getattr(model, "dynamic", False):
+        raise ValueError("the checkpoint is a single-image DLP (model.world.horizon=1): it has no "
+                         "latent actions; train an LPWM (horizon > 1)")
+    if w.action_dim > 0:
+        raise ValueError(
+            f"the world model is action-conditioned (model.world.action_dim={w.action_dim}): its "
+            "latent actions are inferred with the true actions as input, which the controller "
+            "does not have. Train the LPWM without action conditioning (action_dim=0, as the "
+            "reference's panda/ogbench configs: action_condition=false) and with "
+            "model.world.goal_condition=true")
+
+
+def view_major(z: torch.Tensor, n_views: int) -> torch.Tensor:
+    """Latent actions [B*V, T, M+1, d] (views folded into the batch, view inner) ->
+    [B, T, V*(M+1), d] (one token set per timestep, views major)."""
+    bv, t, n, d = z.shape
+    return z.view(bv // n_views, n_views, t, n, d).transpose(1, 2).reshape(bv // n_views, t, n_views * n, d)
+
+
+def images_of(frames: np.ndarray | torch.Tensor, device) -> torch.Tensor:
+    """uint8 [B, F, V, H, W, 3] -> float [B*V, F, 3, H, W] in [0, 1] (the model's layout)."""
+    x = torch.as_tensor(np.asarray(frames) if not isinstance(frames, torch.Tensor) else frames)
+    x = x.to(device).permute(0, 2, 1, 5, 3, 4).float() / 255.0  # [B, V, F, 3, H, W]
+    return x.flatten(0, 1)
+
+
+def goal_images_of(goal: np.ndarray | torch.Tensor, device) -> torch.Tensor:
+    """uint8 [B, V, H, W, 3] -> float [B*V, 3, H, W] in [0, 1]."""
+    g = torch.as_tensor(np.asarray(goal) if not isinstance(goal, torch.Tensor) else goal)
+    return (g.to(device).permute(0, 1, 4, 2, 3).float() / 255.0).flatten(0, 1)
+
+
+@torch.no_grad()
+def encode_states(model, x: torch.Tensor, chunk: int = 64) -> dict[str, torch.Tensor]:
+    """Posterior means of frames x [B*V, F, 3, H, W] -> {key: [B*V, F, ...]} (STATE_KEYS),
+    encoded `chunk` frames at a time (frames are encoded independently)."""
+    parts = [model.encode(x[:, s:s + chunk], deterministic=True) for s in range(0, x.shape[1], chunk)]
+    return {k: torch.cat([getattr(p, k) for p in parts], 1) for k in STATE_KEYS}
+
+
+@torch.no_grad()
+def inverse_latent_actions(model, states: dict[str, torch.Tensor],
+                           goal_proj: Optional[torch.Tensor] = None, first: int = 0) -> torch.Tensor:
+    """Latent inverse-dynamics means of the transitions first..F-2 of a particle sequence.
+
+    states: {key: [B*V, F, ...]} (STATE_KEYS); goal_proj [B*V, 1, M+1, D] or None. The latent
+    action of n -> n+1 is the posterior head's output at frame n+1 of the window of the last
+    <= T+1 frames ending there (the reference's sliding window; one causal pass when F <= T+1).
+    Returns [B*V, F-1-first, M+1, d_c].
+    """
+    T = model.cfg.world.horizon
+    F = states["z_pos"].shape[1]
+    if F <= T + 1:
+        return model.context(*(states[k] for k in STATE_KEYS), goal_proj=goal_proj).post_mu[:, first + 1:]
+    out = []
+    for n in range(first, F - 1):
+        lo = max(0, n + 1 - T)
+        c = model.context(*(states[k][:, lo:n + 2] for k in STATE_KEYS), goal_proj=goal_proj)
+        out.append(c.post_mu[:, -1:])
+    return torch.cat(out, 1)
+
+
+# ------------------------------------------------------------------------- training data
+
+
+@torch.no_grad()
+def latent_action_pairs(model, data_dir, split: str = "train", window_stride: int = 1,
+                        batch_windows: int = 64, device="cpu", progress: bool = True,
+                        max_gb: float = 4.0) -> dict[str, torch.Tensor]:
+    """(latent action, action) pairs of a split, from the frozen LPWM.
+
+    Each episode is encoded once (posterior means); the context module then runs on every
+    window of T+1 frames (offsets 0, s, 2s, ... with s = `window_stride`) with the episode's
+    goal, and each transition t -> t+1 of a window whose frame t+1 is real gives one pair.
+    Returns {"z": float [S, V*(M+1), d_c], "actions": float [S, A]} on the CPU.
+    """
+    from lpwm.data.dataset import EpisodeDataset
+    from lpwm.data.format import split_info
+
+    check_world_model(model)
+    T, goal_cond = model.cfg.world.horizon, model.cfg.world.goal_condition
+    episodes = EpisodeDataset(data_dir, split)
+    if len(episodes) == 0:
+        raise ValueError(f"{data_dir}: split {split!r} has no episodes")
+    info = split_info(data_dir, split)
+    cond = info["conditioning"]
+    if not cond["actions"]:
+        raise ValueError(f"{data_dir}: split {split!r} has no actions; the mapping network learns "
+                         "from (video, action) pairs")
+    if goal_cond and not cond["goal"]:
+        raise ValueError(f"{data_dir}: split {split!r} has no goal images, but the world model is "
+                         "goal-conditioned")
+    V = int(info["views"])
+    if V != model.cfg.particles.n_views:
+        raise ValueError(f"{data_dir} has {V} view(s); the world model expects {model.cfg.particles.n_views}")
+    n_tok = V * (model.cfg.particles.n_particles + 1)
+    est = sum(max(int(L) - T, 1) for L in episodes.lengths) / window_stride * T
+    est_gb = est * n_tok * model.cfg.world.context_dim * 4 / 1e9
+    if est_gb > max_gb:
+        raise ValueError(f"about {est_gb:.1f} GB of latent actions for split {split!r} (more than "
+                         f"{max_gb} GB); raise --window-stride")
+    zs, acts = [], []
+    for e in tqdm(range(len(episodes)), desc=f"latent actions ({split})", disable=not progress,
+                  dynamic_ncols=True):
+        item = episodes[e]
+        L = len(item["frames"])
+        real = int(item["valid"].sum())
+        states = encode_states(model, images_of(item["frames"][None], device))  # [V, L, ...]
+        gp = model.goal_projection(goal_images_of(item["goal"][None], device)) if goal_cond else None
+        W = min(T + 1, L)
+        offsets = [o for o in range(0, L - W + 1, window_stride) if o < real - 1]
+        actions = torch.from_numpy(item["actions"]).float()
+        valid = torch.from_numpy(item["valid"])
+        for s in range(0, len(offsets), batch_windows):
+            offs = offsets[s:s + batch_windows]
+            win = {k: torch.stack([v[:, o:o + W] for o in offs]).flatten(0, 1) for k, v in states.items()}
+            g = gp.repeat(len(offs), 1, 1, 1) if gp is not None else None
+            z = view_major(inverse_latent_actions(model, win, g), V).cpu()  # [n, W-1, N, d_c]
+            a = torch.stack([actions[o:o + W - 1] for o in offs])
+            m = torch.stack([valid[o + 1:o + W] for o in offs])
+            zs.append(z[m])
+            acts.append(a[m])
+    if not zs:
+        raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")
+    return {"z": torch.cat(zs), "actions": torch.cat(acts)}
+
+
+# ------------------------------------------------------------------------------ training
+
+
+def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_size: int = 256,
+                  lr: float = 3e-4, weight_decay: float = 0.0, mapping: Optional[dict] = None,
+                  loss: str = "l1", split: str = "train", val_split: Optional[str] = "val",
+                  window_stride: int = 1, seed: int = 0, device="auto", ckpt_every: int = 500,
+                  progress: bool = True, overwrite: bool = False,
+                  world_source: Optional[dict] = None) -> FitResult:
+    """Train the mapping network on `data_dir` with the frozen LPWM `world` (config
+    `world_cfg`, an LpwmConfig) and write the policy folder `out` (mapping + world weights).
+
+    mapping: MappingConfig fields to override (dim, layers, heads, dropout, token_embed).
+    The latent actions of the data are computed once (`latent_action_pairs`), then `steps`
+    Adam steps on random batches of pairs; every `ckpt_every` steps the validation L1 (on
+    `val_split`, when the data has it) is measured and the policy folder is updated.
+    """
+    out = check_new_folder(out, overwrite)
+    dev = resolve_device(device)
+    torch.manual_seed(seed)
+    world = world.to(dev).eval()
+    for p in world.parameters():
+        p.requires_grad_(False)
+    train = latent_action_pairs(world, data_dir, split, window_stride, device=dev, progress=progress)
+    val = None
+    if val_split:
+        try:
+            val = latent_action_pairs(world, data_dir, val_split, window_stride, device=dev,
+                                      progress=progress)
+        except (FileNotFoundError, ValueError, KeyError) as e:
+            print(f"no validation ({e})")
+    n_tok, d_c = train["z"].shape[1:]
+    cfg = MappingConfig(context_dim=int(d_c), n_tokens=int(n_tok),
+                        action_dim=int(train["actions"].shape[1]))
+    cfg = MappingConfig.from_dict({**cfg.to_dict(), **(mapping or {})})
+    net = MappingNetwork(cfg).to(dev)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
+    z_train, a_train = train["z"].to(dev), train["actions"].to(dev)
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+
+    def step_fn(step: int) -> float:
+        net.train()
+        idx = torch.randint(0, len(z_train), (batch_size,), generator=gen).to(dev)
+        return optimizer_step(opt, action_loss(net(z_train[idx][:, None])[:, 0], a_train[idx], kind=loss))
+
+    @torch.no_grad()
+    def val_fn() -> Optional[float]:
+        if val is None:
+            return None
+        net.eval()
+        total = 0.0
+        for s in range(0, len(val["z"]), 4096):
+            z, a = val["z"][s:s + 4096].to(dev), val["actions"][s:s + 4096].to(dev)
+            total += action_loss(net(z[:, None])[:, 0], a, kind=loss).item() * len(z)
+        return total / len(val["z"])
+
+    p = world_cfg.model.particles
+    meta = {
+        "mapping": cfg.to_dict(),
+        "world": {"config": world_cfg.to_dict(), **(world_source or {})},
+        "action_dim": cfg.action_dim, "image_size": p.image_size, "n_views": p.n_views,
+        "data": {"path": str(Path(data_dir).resolve()), "split": split, "val_split": val_split,
+                 "pairs": len(z_train), "val_pairs": None if val is None else len(val["z"]),
+                 "window_stride": window_stride},
+        "optim": {"steps": steps, "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
+                  "loss": loss, "seed": seed},
+    }
+
+    def save_fn(step: int, record: dict) -> None:
+        save_policy(out, "lpwm", {"mapping": net.state_dict(), "world": world.state_dict()},
+                    dict(meta, train=record))
+
+    return fit(step_fn, steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=ckpt_every,
+               progress=progress, desc="mapping")
+
+
+def load_lpwm_policy(folder, device="cpu"):
+    """(world model, mapping network, policy.json) of an "lpwm" policy folder, in eval mode."""
+    from lpwm.config import LpwmConfig
+    from lpwm.world_model import build_model
+
+    meta, weights = load_policy(folder, kind="lpwm", device=device)
+    world_cfg = LpwmConfig.from_dict(meta["world"]["config"])
+    world = build_model(world_cfg.model)
+    world.load_state_dict(weights["world"])
+    net = MappingNetwork(MappingConfig.from_dict(meta["mapping"]))
+    net.load_state_dict(weights["mapping"])
+    return world.to(device).eval(), net.to(device).eval(), meta

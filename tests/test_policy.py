@@ -1,0 +1,279 @@
+"""Policy learning with a pre-trained LPWM: the mapping network (shapes, overfitting, training on
+a frozen LPWM), the controller loop in the pusher environment, the GCBC baseline, closed-loop
+evaluation with JSON reports, the policy folder format and the `lpwm policy` commands.
+
+World models here are tiny and untrained (16x16 images): the tests check plumbing, not skill."""
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lpwm.cli import main as lpwm_main
+from lpwm.config import apply_overrides, get_preset
+from lpwm.data.format import Episode, done_from_length, write_dataset
+from lpwm.policy.controller import ControllerConfig, LPWMController, particle_goal_distance
+from lpwm.policy.gcbc import GCBCPolicy, train_gcbc
+from lpwm.policy.mapping import (MappingConfig, MappingNetwork, check_world_model, encode_states,
+                                 images_of, inverse_latent_actions, latent_action_pairs,
+                                 load_lpwm_policy, train_mapping)
+from lpwm.policy.store import PolicyError, load_policy, save_policy
+from lpwm.world_model import build_model
+
+torch.set_num_threads(1)
+SIZE = 16
+MICRO = ["model.particles.image_size=16", "model.particles.patch_size=4",
+         "model.particles.n_particles=16", "model.particles.n_render=4",
+         "model.particles.obj_base_ch=8", "model.particles.obj_final_cnn_ch=8",
+         "model.particles.bg_base_ch=8", "model.particles.bg_final_cnn_ch=8",
+         "model.particles.mlp_hidden_dim=32", "model.particles.bg_ch_mult=[1,2,2]",
+         "model.particles.obj_ch_mult=[1,2]", "model.particles.obj_ch_mult_prior=[1]",
+         "model.world.dim=32", "model.world.horizon=3", "model.world.dyn_layers=1"]
+
+
+def micro_world(goal: bool = True, extra=()):
+    """A tiny untrained LPWM for 16x16 single-view frames (T = 3, M = 16, d_c = 7)."""
+    torch.manual_seed(0)
+    cfg = apply_overrides(get_preset("tiny"), MICRO + [f"model.world.goal_condition={str(goal).lower()}",
+                                                       *extra])
+    return build_model(cfg.model).eval(), cfg
+
+
+def has_sim() -> bool:
+    if any(importlib.util.find_spec(m) is None for m in ("mujoco", "gymnasium")):
+        return False
+    from lpwm.envs.render import RenderError, choose_gl_backend
+
+    try:
+        choose_gl_backend()
+    except RenderError:
+        return False
+    return True
+
+
+needs_sim = pytest.mark.skipif(not has_sim(), reason="needs mujoco + gymnasium with offscreen rendering")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """A tiny dataset: 16x16 frames of a square moved by the actions, goals, one short episode."""
+    root = tmp_path_factory.mktemp("policy") / "data"
+    rng = np.random.default_rng(0)
+
+    def episode(L, real):
+        frames = np.zeros((L, 1, SIZE, SIZE, 3), np.uint8)
+        actions = rng.uniform(-1, 1, (L, 2)).astype(np.float32)
+        actions[real - 1:] = 0
+        y, x = 6, 6
+        for t in range(L):
+            frames[t, 0, y:y + 4, x:x + 4] = (255, 60, 60)
+            if t < real - 1:
+                y = int(np.clip(y + round(2 * actions[t, 1]), 0, SIZE - 4))
+                x = int(np.clip(x + round(2 * actions[t, 0]), 0, SIZE - 4))
+        for t in range(real, L):
+            frames[t] = frames[real - 1]
+        return Episode(frames=frames, actions=actions, goal=frames[real - 1].copy(),
+                       done=done_from_length(L, real))
+
+    write_dataset(root, {"train": [episode(10, 10), episode(10, 6), episode(8, 8)],
+                         "val": [episode(10, 9)]})
+    return root
+
+
+# ----------------------------------------------------------------------------- mapping network
+
+
+def test_mapping_shapes_and_act_token():
+    cfg = MappingConfig(context_dim=7, n_tokens=17, action_dim=2, dim=32, heads=2)
+    net = MappingNetwork(cfg)
+    z = torch.randn(3, 5, 17, 7)
+    assert net.tokens(z).shape == (3, 5, 17 + 1, 32)  # [B, T, M+2, D]: M+1 latent actions + [ACT]
+    assert net(z).shape == (3, 5, 2)
+    # timesteps are pooled independently
+    torch.testing.assert_close(net(z[:, 2:3]), net(z)[:, 2:3])
+    with pytest.raises(ValueError, match="17 latent actions of 7 values"):
+        net(torch.randn(1, 1, 16, 7))
+    assert MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2, token_embed=False)).token_embed is None
+
+
+def test_mapping_overfits_a_tiny_set():
+    torch.manual_seed(0)
+    z, a = torch.randn(16, 1, 9, 7), torch.rand(16, 1, 2) * 2 - 1
+    net = MappingNetwork(MappingConfig(context_dim=7, n_tokens=9, action_dim=2, dim=32, heads=2))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(300):
+        loss = (net(z) - a).abs().sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.1
+
+
+def test_inverse_latents_slide_like_the_reference_window():
+    world, _ = micro_world()
+    x = torch.rand(2, 6, 3, SIZE, SIZE)  # F = 6 > T+1 = 4 frames: sliding windows
+    states = encode_states(world, x)
+    full = inverse_latent_actions(world, states, first=0)
+    assert full.shape == (2, 5, 17, 7)
+    head = inverse_latent_actions(world, {k: v[:, :4] for k, v in states.items()})  # one pass
+    torch.testing.assert_close(full[:, :3], head, atol=1e-5, rtol=1e-5)
+    last = world.context(*(states[k][:, 2:6] for k in ("z_pos", "z_scale", "z_transp", "z_depth",
+                                                       "z_feat", "z_bg"))).post_mu[:, -1]
+    torch.testing.assert_close(full[:, -1], last, atol=1e-5, rtol=1e-5)
+
+
+def test_world_model_checks():
+    world, _ = micro_world(extra=["model.world.action_dim=2"])
+    with pytest.raises(ValueError, match="action-conditioned"):
+        check_world_model(world)
+    dlp, _ = micro_world(extra=["model.world.horizon=1"])
+    with pytest.raises(ValueError, match="no latent actions"):
+        check_world_model(dlp)
+
+
+def test_latent_action_pairs_and_train_mapping(dataset, tmp_path):
+    world, cfg = micro_world()
+    pairs = latent_action_pairs(world, dataset, "train", progress=False)
+    assert pairs["z"].shape[1:] == (17, 7) and pairs["actions"].shape[1] == 2
+    assert len(pairs["z"]) == len(pairs["actions"])
+    out = tmp_path / "pol"
+    r = train_mapping(world, cfg, dataset, out, steps=6, batch_size=8, ckpt_every=3,
+                      mapping={"dim": 32, "heads": 2}, progress=False)
+    assert r.steps == 6 and r.val_loss is not None and len(r.history) == 2
+    w2, net, meta = load_lpwm_policy(out)
+    assert meta["kind"] == "lpwm" and meta["train"]["step"] == 6 and meta["mapping"]["n_tokens"] == 17
+    for k, v in world.state_dict().items():
+        torch.testing.assert_close(w2.state_dict()[k], v)
+    with pytest.raises(PolicyError, match="already holds a policy"):
+        train_mapping(world, cfg, dataset, out, steps=1, progress=False)
+
+
+def test_latent_action_pair_count(dataset):
+    world, _ = micro_world()
+    pairs = latent_action_pairs(world, dataset, "train", progress=False)
+    # one pair per transition t -> t+1 of every window of T+1 = 4 frames whose frame t+1 is
+    # real (windows start before the last real frame)
+    def count(L, real, W=4):
+        return sum(sum(1 for j in range(W - 1) if o + j + 1 < real) for o in range(0, L - W + 1) if o < real - 1)
+    assert len(pairs["z"]) == count(10, 10) + count(10, 6) + count(8, 8)
+
+
+# ----------------------------------------------------------------------------- store
+
+
+def test_policy_store_is_content_addressed_and_verified(tmp_path):
+    a = {"w": torch.ones(3)}
+    save_policy(tmp_path, "gcbc", {"gcbc": a}, {"note": 1})
+    save_policy(tmp_path, "gcbc", {"gcbc": {"w": torch.zeros(3)}}, {"note": 2})
+    assert len(list(tmp_path.glob("*.safetensors"))) == 1  # the old weights were removed
+    meta, w = load_policy(tmp_path, kind="gcbc")
+    assert meta["note"] == 2 and torch.equal(w["gcbc"]["w"], torch.zeros(3))
+    with pytest.raises(PolicyError, match="expected a 'lpwm' policy"):
+        load_policy(tmp_path, kind="lpwm")
+    f = next(tmp_path.glob("*.safetensors"))
+    f.write_bytes(f.read_bytes()[:-1] + b"\x01")
+    with pytest.raises(PolicyError, match="SHA-256"):
+        load_policy(tmp_path)
+    with pytest.raises(PolicyError, match="not a policy folder"):
+        load_policy(tmp_path / "nothing")
+
+
+# ----------------------------------------------------------------------------- controller
+
+
+def test_particle_goal_distance_prefers_the_goal():
+    pos = torch.rand(1, 5, 2)
+    feat = torch.randn(1, 5, 4)
+    on = torch.ones(1, 5, 1)
+    near = particle_goal_distance(torch.cat([pos, pos + 0.5]), feat.repeat(2, 1, 1), on.repeat(2, 1, 1),
+                                  pos, feat, on)
+    assert near[0] < 1e-6 < near[1]
+
+
+def test_controller_plans_in_batch_without_env():
+    world, _ = micro_world()
+    net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2)).eval()
+    ctrl = LPWMController(world, net, ControllerConfig(history=2, candidates=3, execute=2))
+    assert ctrl.cfg.horizon == 2  # T+1-history
+    rng = np.random.default_rng(0)
+    ctrl.reset(rng.integers(0, 255, (1, SIZE, SIZE, 3), dtype=np.uint8), seed=0)
+    obs = rng.integers(0, 255, (1, SIZE, SIZE, 3), dtype=np.uint8)
+    a0 = ctrl.act(obs)
+    assert a0.shape == (2,) and ctrl.plans == 1 and ctrl.last_plan.scores.shape == (3,)
+    assert ctrl.last_plan.frames.shape == (1, 1 + 2, 3, SIZE, SIZE)
+    ctrl.act(obs)
+    ctrl.act(obs)  # the third step replans (execute=2), now with two history frames
+    assert ctrl.plans == 2 and ctrl.last_plan.frames.shape[1] == 2 + 2
+    ctrl.reset(ctrl_goal := rng.integers(0, 255, (1, SIZE, SIZE, 3), dtype=np.uint8), seed=0)
+    first = ctrl.act(obs)
+    ctrl.reset(ctrl_goal, seed=0)
+    torch.testing.assert_close(torch.from_numpy(ctrl.act(obs)), torch.from_numpy(first))  # seeded
+    with pytest.raises(ValueError, match="expected uint8"):
+        ctrl.act(np.zeros((1, 8, 8, 3), np.uint8))
+
+
+@needs_sim
+def test_controller_loop_runs_in_the_pusher(tmp_path):
+    from lpwm.policy.evaluate import evaluate
+
+    world, _ = micro_world()
+    net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2)).eval()
+    ctrl = LPWMController(world, net, ControllerConfig(candidates=2))
+    report = evaluate(ctrl, "pusher", episodes=1, max_steps=5, progress=False,
+                      env_kwargs={"num_objects": 1})
+    assert report["env_kwargs"]["image_size"] == SIZE and report["env_kwargs"]["views"] == 1
+    assert report["records"][0]["steps"] == 5 and ctrl.plans == 3  # horizon 2: plans at 0, 2, 4
+    assert set(report["tasks"]) == {"objects=1"}
+
+
+# ----------------------------------------------------------------------------- gcbc, baselines
+
+
+def test_gcbc_trains_and_acts(dataset, tmp_path):
+    out = tmp_path / "gcbc"
+    r = train_gcbc(dataset, out, steps=4, batch_size=8, ckpt_every=2, progress=False)
+    assert r.steps == 4 and r.val_loss is not None
+    pol = GCBCPolicy.load(out)
+    assert (pol.image_size, pol.n_views) == (SIZE, 1)
+    pol.reset(np.zeros((1, SIZE, SIZE, 3), np.uint8))
+    assert pol.act(np.zeros((1, SIZE, SIZE, 3), np.uint8)).shape == (2,)
+    train_gcbc(dataset, out, steps=1, goal="future", progress=False, overwrite=True)
+
+
+@needs_sim
+def test_random_baseline_eval_writes_json(tmp_path):
+    out = tmp_path / "random.json"
+    rc = lpwm_main(["policy", "eval", "--baseline", "random", "--env", "pusher", "--episodes", "2",
+                    "--seeds", "0", "1", "--max-steps", "3", "--env-opt", "image_size=16",
+                    "--env-opt", "views=1", "--no-progress", "--out", str(out)])
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    assert rep["format"] == "lpwm-policy-eval" and rep["seeds"] == [0, 1]
+    assert set(rep["tasks"]) == {"objects=2", "objects=3"}
+    for t in rep["tasks"].values():
+        assert t["episodes"] == 4 and 0.0 <= t["success_rate"] <= 1.0 and set(t["per_seed"]) == {"0", "1"}
+    assert rep["overall"]["episodes"] == 8 and len(rep["records"]) == 8
+    assert len({r["env_seed"] for r in rep["records"]}) == 8
+
+
+@needs_sim
+def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path):
+    from lpwm.train.checkpoint import CheckpointManager
+
+    world, cfg = micro_world()
+    CheckpointManager(tmp_path / "run" / "checkpoints").save(
+        1, world.state_dict(), None, {"config": cfg.to_dict()})
+    pol = tmp_path / "pol"
+    assert lpwm_main(["policy", "train", str(tmp_path / "run"), "--data", str(dataset), "--out", str(pol),
+                      "--steps", "2", "--batch-size", "4", "--dim", "32", "--heads", "2",
+                      "--no-progress"]) == 0
+    out = tmp_path / "eval.json"
+    assert lpwm_main(["policy", "eval", str(pol), "--env", "pusher", "--episodes", "1", "--max-steps", "2",
+                      "--env-opt", "num_objects=1", "--no-progress", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["policy"]["kind"] == "lpwm" and rep["policy"]["controller"]["horizon"] == 2
+    assert lpwm_main(["policy", "eval", str(pol), "--baseline", "gcbc", "--env", "pusher",
+                      "--episodes", "1"]) == 2  # a clear error: not a GCBC policy
