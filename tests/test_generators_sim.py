@@ -64,6 +64,7 @@ def test_physics2d_option_errors(tmp_path):
         physics2d.generate(tmp_path, 2, 10, n_balls=[3, 1])
     with pytest.raises(ValueError, match="frames"):
         physics2d.generate(tmp_path, 2, 1)
+    assert physics2d.resolve_options({"n_balls": "1,2"})["n_balls_range"] == (1, 2)  # --opt n_balls=1,2
 
 
 def test_obj3d_two_views(tmp_path):

@@ -42,8 +42,16 @@ def float_range(generator: str, name: str, value) -> tuple[float, float]:
 
 
 def resolve(generator: str, options: dict, defaults: dict) -> dict:
-    """Options over defaults (unknown names refused, command-line strings converted)."""
-    return check_options(options, defaults, generator)
+    """Options over defaults (unknown names refused, command-line strings converted; a range
+    option also reads "min,max")."""
+    opts = dict(options)
+    for key, value in options.items():
+        if isinstance(value, str) and isinstance(defaults.get(key), (list, tuple)):
+            try:
+                opts[key] = [float(v) if "." in v else int(v) for v in value.split(",")]
+            except ValueError:
+                raise ValueError(f"{generator}: option {key}={value!r}: expected min,max numbers") from None
+    return check_options(opts, defaults, generator)
 
 
 def public_options(opts: dict, defaults: dict) -> dict:
