@@ -11,6 +11,7 @@ _REGISTRARS = [
     ("lpwm.reference.cli", "register"),
     ("lpwm.train.cli", "register"),
     ("lpwm.policy.cli", "register"),
+    ("lpwm.eval_cli", "register"),
 ]
 
 

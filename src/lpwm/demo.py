@@ -1,0 +1,210 @@
+"""`lpwm demo --out DIR` (what `make demo` runs): data -> training -> evaluation -> pictures.
+
+1. DIR/data: the built-in stochastic bouncing-balls dataset (`balls-stochastic`, 64x64), reused
+   when a previous demo made the same one;
+2. DIR/run: the `tiny` preset trained on the CPU by `lpwm.train.trainer.Trainer` for a bounded
+   time (`train.max_minutes`; the run folder of a previous demo is replaced);
+3. DIR/run/eval.json: the evaluation protocol (latent-action-conditioned prediction, PSNR/SSIM
+   over the predicted frames) beside the copy-last-frame baseline;
+4. DIR/run/viz/decomposition.png, DIR/run/videos/rollout.{gif,mp4} and DIR/run/report.html.
+
+With the default 9 training minutes the whole demo takes about 11 minutes on a 2-core machine.
+`--quick` swaps in a micro model on 32x32 frames and a handful of steps (a smoke test, seconds).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+from lpwm.config import LpwmConfig, get_preset
+
+GENERATOR = "balls-stochastic"
+COND, PRED = 4, 8  # evaluation: 4 conditioning frames (T = 4 allows up to 5), 8 predicted
+
+
+@dataclass
+class DemoPlan:
+    """The sizes of one demo run."""
+
+    episodes: int = 240
+    frames: int = 24
+    image_size: int = 64
+    minutes: float = 9.0
+    steps: int = 100_000  # the time limit ends training first
+    seed: int = 0
+    quick: bool = False
+
+
+@dataclass
+class DemoResult:
+    """What the demo made: the folders and files, the evaluation results and the time taken."""
+
+    data: Path
+    run: Path
+    report: Path
+    eval_json: Path
+    picture: Path
+    videos: list
+    results: dict
+    train_steps: int
+    seconds: dict = field(default_factory=dict)
+
+
+def micro_config(image_size: int = 32) -> LpwmConfig:
+    """A very small LPWM (about 0.25M parameters) on 32x32 frames: the `tiny` preset with
+    M = 16 proposals, L = 4 rendered, 8-channel CNNs, D = 32. For smoke tests."""
+    cfg = get_preset("tiny")
+    p, w = cfg.model.particles, cfg.model.world
+    p.image_size, p.patch_size, p.n_particles, p.n_render = image_size, 8, (image_size // 8) ** 2, 4
+    p.bg_res_from_fc = 4
+    p.obj_base_ch = p.obj_final_cnn_ch = p.bg_base_ch = p.bg_final_cnn_ch = 8
+    p.mlp_hidden_dim = 32
+    w.dim, w.ctx_layers, w.dyn_layers = 32, 1, 1
+    cfg.data.batch_size = 4
+    return cfg.validate()
+
+
+def demo_config(plan: DemoPlan, data: Path) -> LpwmConfig:
+    """The training config of the demo: `tiny` (or `micro_config` with --quick), time-limited."""
+    cfg = micro_config(plan.image_size) if plan.quick else get_preset("tiny")
+    cfg.data.path = str(data)
+    cfg.train.steps = plan.steps
+    cfg.train.max_minutes = plan.minutes
+    cfg.train.ckpt_every = 100
+    cfg.train.log_every = 5 if plan.quick else 10
+    cfg.train.eval_every = 0
+    cfg.train.seed = plan.seed
+    return cfg.validate()
+
+
+def _make_data(plan: DemoPlan, data: Path, log: Callable[[str], None]) -> None:
+    """Generate the dataset unless `data` already holds this very one."""
+    from lpwm.data.format import DataError, read_index
+    from lpwm.data.generators import generate
+
+    try:
+        meta = read_index(data).get("meta", {})
+        same = (meta.get("generator") == GENERATOR and meta.get("seed") == plan.seed
+                and meta.get("image_size") == plan.image_size and meta.get("frames") == plan.frames
+                and sum(len(s["episodes"]) for s in read_index(data)["splits"].values()) == plan.episodes)
+    except (DataError, FileNotFoundError, OSError, KeyError):
+        same = False
+    if same:
+        log(f"[1/5] reusing the dataset in {data}")
+        return
+    log(f"[1/5] generating {plan.episodes} {GENERATOR} episodes of {plan.frames} frames "
+        f"({plan.image_size}x{plan.image_size}) in {data}")
+    generate(GENERATOR, data, episodes=plan.episodes, frames=plan.frames, image_size=plan.image_size,
+             seed=plan.seed, overwrite=True, progress=False)
+
+
+def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
+             log: Callable[[str], None] = print) -> DemoResult:
+    """Run the whole demo into folder `out` (see the module docstring)."""
+    from lpwm.eval.generate import rollout_video, write_video
+    from lpwm.eval.loading import load_checkpoint_model
+    from lpwm.eval.protocol import (EvalSettings, clip_batches, evaluate, format_table,
+                                    model_inputs, save_results)
+    from lpwm.train.trainer import Trainer
+    from lpwm.viz.decompose import decompose, decomposition_grid
+    from lpwm.viz.draw import save_png
+    from lpwm.viz.report import write_report
+
+    plan = plan or DemoPlan()
+    if plan.frames < COND + PRED:
+        raise ValueError(f"the demo evaluates {COND} + {PRED} frames; episodes need at least "
+                         f"{COND + PRED} frames, got {plan.frames}")
+    out = Path(out)
+    data, run = out / "data", out / "run"
+    seconds, t0 = {}, time.monotonic()
+    _make_data(plan, data, log)
+    seconds["data"] = time.monotonic() - t0
+
+    t = time.monotonic()
+    cfg = demo_config(plan, data)
+    log(f"[2/5] training {'a micro model' if plan.quick else 'the tiny preset'} for at most "
+        f"{plan.minutes:g} min / {plan.steps} steps in {run}")
+    trainer = Trainer(cfg, run, overwrite=True, progress=progress, tensorboard=False)
+    result = trainer.fit()
+    seconds["train"] = time.monotonic() - t
+    log(f"      {result.reason}: {result.step} steps in {seconds['train']:.0f} s")
+
+    t = time.monotonic()
+    model, cfg = load_checkpoint_model(run, "last", "cpu")
+    settings = EvalSettings(cond=COND, pred=PRED, split="test", batch_size=8)
+    log(f"[3/5] evaluating on the test split (cond {COND}, pred {PRED})")
+    results = evaluate(model, data, settings, progress=progress)
+    results = {"checkpoint": str(run), "step": result.step, **results}
+    eval_json = save_results(results, run / "eval.json")
+    seconds["eval"] = time.monotonic() - t
+
+    t = time.monotonic()
+    log("[4/5] pictures and videos")
+    batches, _, _ = clip_batches(data, "test", plan.frames, 1)
+    batch, _ = next(batches)
+    inp = model_inputs(model, batch, next(model.parameters()).device)
+    picture = run / "viz" / "decomposition.png"
+    save_png(decomposition_grid(decompose(model, inp.x[:, :cfg.model.world.horizon + 1])), picture)
+    video = rollout_video(model, inp, COND, plan.frames - COND, sample=True, samples=2, overlay=True,
+                          seed=plan.seed)
+    videos = [write_video(run / "videos" / f"rollout{ext}", video.frames, fps=6) for ext in (".gif", ".mp4")]
+    seconds["pictures"] = time.monotonic() - t
+
+    log("[5/5] report")
+    report = write_report(run)
+    seconds["total"] = time.monotonic() - t0
+    log("")
+    log(format_table(results))
+    log("")
+    log(f"demo finished in {seconds['total'] / 60:.1f} min; report: {report.resolve()}")
+    return DemoResult(data, run, report, eval_json, picture, videos, results, result.step, seconds)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `lpwm demo`."""
+    p = subparsers.add_parser(
+        "demo", help="make data, train the tiny preset on the CPU, evaluate, write a report",
+        description="The end-to-end demo: the balls-stochastic dataset, the tiny preset trained "
+                    "for --minutes, the evaluation against the copy-last-frame baseline, the "
+                    "decomposition picture, a rollout video and the HTML report (DIR/run/report.html). "
+                    "About 11 minutes on a 2-core CPU with the defaults.",
+        epilog="example:\n  lpwm demo --out runs/demo\n  lpwm demo --out /tmp/demo --quick",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    d = DemoPlan()
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="demo folder (data/ and run/)")
+    p.add_argument("--minutes", type=float, default=d.minutes,
+                   help=f"training time limit in minutes (default {d.minutes:g})")
+    p.add_argument("--steps", type=int, default=None, help="training steps at most (default: the time decides)")
+    p.add_argument("--episodes", type=int, default=None, help=f"episodes to generate (default {d.episodes})")
+    p.add_argument("--frames", type=int, default=d.frames, help=f"frames per episode (default {d.frames})")
+    p.add_argument("--seed", type=int, default=0, help="seed of the data and the training")
+    p.add_argument("--quick", action="store_true",
+                   help="micro model, 32x32 frames, 12 episodes, 3 steps: a smoke test")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run_demo_cli)
+
+
+def run_demo_cli(args: argparse.Namespace) -> int:
+    """Entry point of `lpwm demo`."""
+    if args.minutes <= 0:
+        raise ValueError(f"--minutes {args.minutes}: must be > 0")
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps {args.steps}: must be >= 1")
+    if args.episodes is not None and args.episodes < 10:
+        raise ValueError(f"--episodes {args.episodes}: need at least 10 (so that the test split has one)")
+    plan = DemoPlan(minutes=args.minutes, frames=args.frames, seed=args.seed, quick=args.quick)
+    if args.quick:
+        plan.episodes, plan.image_size, plan.steps, plan.frames = 12, 32, 3, max(args.frames, COND + PRED)
+        if args.frames == DemoPlan().frames:
+            plan.frames = COND + PRED
+    if args.episodes is not None:
+        plan.episodes = args.episodes
+    if args.steps is not None:
+        plan.steps = args.steps
+    run_demo(args.out, plan, progress=not args.no_progress,
+             log=lambda s: print(s, file=sys.stdout, flush=True))
+    return 0

@@ -1,0 +1,62 @@
+"""Load a trained model for evaluation: a run folder or a checkpoint folder -> (model, config).
+
+A thin layer over `lpwm.train.checkpoint.load_model` that resolves the device and turns every
+way a path can be wrong into one `ValueError` whose message names the path (the CLI prints it).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Tuple
+
+import torch
+
+from lpwm.config import LpwmConfig
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """"auto" -> cuda when available, else cpu; anything else as torch spells it."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise ValueError(f"--device {name!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available on this machine")
+    return device
+
+
+def load_checkpoint_model(path, which: str = "last", device: str | torch.device = "cpu"
+                          ) -> Tuple[torch.nn.Module, LpwmConfig]:
+    """The model of a checkpoint in eval mode, and its resolved config.
+
+    path: a run folder (its `which` checkpoint: "last", "best_elbo" or "best_lpips") or one
+    checkpoint folder. Raises ValueError (CheckpointError) naming the path when it is neither,
+    when a file is missing or corrupt, or when the weights do not fit the saved config.
+    """
+    from lpwm.train.checkpoint import CheckpointError, load_model
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such run or checkpoint folder")
+    device = device if isinstance(device, torch.device) else resolve_device(device)
+    try:
+        model, cfg = load_model(path, which=which, device=device)
+    except RuntimeError as e:  # load_state_dict: missing / unexpected keys, shape mismatch
+        raise CheckpointError(f"{path}: the weights do not fit the model its config describes: "
+                              f"{str(e).splitlines()[0]}") from e
+    return model, cfg
+
+
+def checkpoint_info(path, which: str = "last") -> dict:
+    """{"checkpoint": folder, "step": step} of the checkpoint `load_checkpoint_model` reads."""
+    import json
+
+    from lpwm.train.checkpoint import STATE_FILE, find_checkpoint
+
+    folder = find_checkpoint(path, which)
+    try:
+        step = int(json.loads((folder / STATE_FILE).read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        step = None
+    return {"checkpoint": str(folder), "step": step}

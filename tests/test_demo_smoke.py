@@ -1,0 +1,59 @@
+"""`lpwm demo --quick`: the whole chain (data, training through the Trainer, evaluation against
+the copy-last baseline, pictures, videos, report) runs and leaves every file it promises."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from lpwm.cli import main as lpwm_main
+from lpwm.demo import DemoPlan, _make_data
+
+torch.set_num_threads(1)
+
+
+def test_quick_demo_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    rc = lpwm_main(["demo", "--out", str(out), "--quick", "--steps", "2", "--no-progress"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    run = out / "run"
+    report = run / "report.html"
+    assert f"report: {report.resolve()}" in printed and "copy last frame" in printed
+    res = json.loads((run / "eval.json").read_text())
+    assert res["step"] == 2 and res["cond"] == 4 and res["pred"] == 8
+    for method in ("model", "copy_last"):
+        assert res[method]["psnr"]["frames"] == res["predicted_frames"] > 0
+    for path in (run / "viz" / "decomposition.png", run / "videos" / "rollout.gif",
+                 run / "videos" / "rollout.mp4", run / "checkpoints" / "index.json"):
+        assert path.is_file() and path.stat().st_size > 0, path
+    page = report.read_text()
+    assert "<svg" in page and "copy last frame" in page and "data:image/gif;base64," in page
+
+
+def test_demo_reuses_its_dataset(tmp_path):
+    plan = DemoPlan(episodes=10, frames=12, image_size=32)
+    said = []
+    _make_data(plan, tmp_path / "data", said.append)
+    _make_data(plan, tmp_path / "data", said.append)
+    assert said[0].startswith("[1/5] generating") and said[1].startswith("[1/5] reusing")
+    _make_data(DemoPlan(episodes=10, frames=13, image_size=32), tmp_path / "data", said.append)
+    assert said[2].startswith("[1/5] generating")  # another size: made again
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--minutes", "0"], "--minutes 0"),
+    (["--episodes", "3"], "at least 10"),
+    (["--steps", "0"], "--steps 0"),
+    (["--frames", "5"], "at least 12 frames"),
+])
+def test_demo_bad_arguments(tmp_path, capsys, args, message):
+    assert lpwm_main(["demo", "--out", str(tmp_path / "d")] + args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_demo_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        lpwm_main(["demo", "--help"])
+    assert e.value.code == 0 and "--minutes" in capsys.readouterr().out
