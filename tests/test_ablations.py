@@ -13,15 +13,7 @@ from lpwm.nn.tokens import TokenPool
 from lpwm.nn.transformer import KVCache
 from lpwm.world_model import build_model
 
-from test_conditioning import perturb, random_batch, small_model_config
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from test_conditioning import _one_thread, perturb, random_batch, small_model_config, train_steps  # noqa: F401
 
 
 def _modules(n_views: int = 1, **world):
@@ -127,15 +119,7 @@ def test_additive_position_embeddings():
 def test_additive_position_embeddings_train():
     torch.manual_seed(0)
     model = build_model(small_model_config(pos_embed="additive"))
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=3e-3)
-    batch = random_batch(2, 4)
-    losses = []
-    for _ in range(4):
-        loss, _ = model.compute_loss(batch, LossConfig())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = train_steps(model, random_batch(2, 4), steps=4)
     assert losses[-1] < losses[0]
     assert model.context.frame_embeddings.grad is not None
     assert model.context.pte.pos_embed_t_embedding.grad is None

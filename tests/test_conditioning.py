@@ -59,6 +59,19 @@ def perturb(module: torch.nn.Module, scale: float = 0.1, seed: int = 1) -> torch
     return module
 
 
+def train_steps(model, batch, steps: int = 6, lr: float = 3e-3, loss_cfg=None) -> list[float]:
+    """A few Adam steps of compute_loss on one batch; returns the losses."""
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
+    losses = []
+    for _ in range(steps):
+        loss, _ = model.compute_loss(batch, loss_cfg or LossConfig())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return losses
+
+
 def random_batch(b: int, f: int, v: int = 1, size: int = 32, action_dim: int = 0,
                  goal: bool = False, seed: int = 0, **extra) -> Batch:
     g = torch.Generator().manual_seed(seed)
@@ -329,18 +342,12 @@ def test_multiview_trains_through_compute_loss():
     cfg = small_model_config(2, action_dim=2, goal_condition=True)
     model = build_model(cfg)
     batch = random_batch(2, 4, v=2, action_dim=2, goal=True)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(6):
-        loss, logs = model.compute_loss(batch, LossConfig())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = train_steps(model, batch)
     assert all(np.isfinite(losses)) and losses[-1] < losses[0]
     # after a few steps the AdaLN-Zero projections are non-zero: every conditioning path learns
     params = dict(model.named_parameters())
     for name in ("context.view_embeddings", "dynamics.view_embeddings",
                  "context.action_proj.0.weight", "context.goal_proj.0.weight"):
         assert params[name].grad is not None and params[name].grad.abs().sum() > 0, name
+    _, logs = model.compute_loss(batch, LossConfig())
     assert {"loss_kl_context", "kl_dyn", "psnr"} <= set(logs)

@@ -11,15 +11,8 @@ from lpwm.baselines.dvae import DVAEWorldModel, PatchRollout, check_dvae_config
 from lpwm.config import ConfigError, LossConfig, ModelConfig, get_preset
 from lpwm.world_model import build_model
 
-from test_conditioning import hash_encoder, perturb, random_batch, small_model_config  # noqa: F401
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from test_conditioning import (_one_thread, hash_encoder, perturb, random_batch,  # noqa: F401
+                               small_model_config, train_steps)
 
 
 def dvae_config(n_views: int = 1, **world) -> ModelConfig:
@@ -79,15 +72,9 @@ def test_trains_through_compute_loss():
     torch.manual_seed(0)
     model = build_model(dvae_config())
     batch = random_batch(2, 4)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(6):
-        loss, logs = model.compute_loss(batch, LossConfig())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = train_steps(model, batch)
     assert losses[-1] < losses[0]
+    _, logs = model.compute_loss(batch, LossConfig())
     assert {"loss", "loss_rec", "kl", "kl_dyn", "loss_kl_context", "psnr"} <= set(logs)
 
 
