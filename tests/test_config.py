@@ -6,7 +6,7 @@ from lpwm.config import ConfigError, LpwmConfig, apply_overrides, get_preset
 
 
 def test_presets_round_trip_json():
-    for name in ("tiny", "tiny-dlp", "bench-small"):
+    for name in ("tiny", "tiny-dlp", "small", "small-dlp", "bench-small"):
         cfg = get_preset(name)
         again = LpwmConfig.from_dict(json.loads(cfg.to_json()))
         assert again == cfg

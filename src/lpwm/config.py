@@ -349,10 +349,12 @@ def _choice(obj: Any, prefix: str, name: str, options: list[str]) -> None:
 
 
 def _tiny() -> LpwmConfig:
-    """Trains on a laptop CPU in minutes: 64x64, M=64 proposals, L=8 rendered, D=64."""
-    p = ParticleConfig(image_size=64, patch_size=8, n_particles=64, n_render=8, anchor_s=0.25,
-                       feat_dim=4, bg_feat_dim=4, obj_base_ch=16, obj_final_cnn_ch=16,
-                       bg_base_ch=16, bg_final_cnn_ch=16, mlp_hidden_dim=64,
+    """Trains on a 2-core CPU in minutes: 32x32 frames, M=16 patch particles (8x8 patches),
+    L=6 rendered, 8-px glimpses, D=64, T=4 (clips of 5 frames). Pair it with
+    `lpwm data make balls-stochastic --size 32`."""
+    p = ParticleConfig(image_size=32, patch_size=8, n_particles=16, n_render=6, anchor_s=0.25,
+                       feat_dim=4, bg_feat_dim=4, obj_res_from_fc=4, obj_base_ch=16,
+                       obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16, mlp_hidden_dim=64,
                        obj_ch_mult=(1, 2, 2), obj_ch_mult_prior=(1, 2), bg_ch_mult=(1, 1, 2, 2))
     w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2)
     return LpwmConfig(model=ModelConfig(particles=p, world=w),
@@ -362,7 +364,27 @@ def _tiny() -> LpwmConfig:
 
 
 def _tiny_dlp() -> LpwmConfig:
+    """Single-image DLPv3 at the tiny size (horizon 1: frames are independent images)."""
     cfg = _tiny()
+    cfg.model.world.horizon = 1
+    cfg.data.batch_size = 16
+    return cfg
+
+
+def _small() -> LpwmConfig:
+    """64x64 frames, M=64 patch particles, L=12 rendered, D=128: a laptop-CPU hour or a GPU."""
+    cfg = _tiny()
+    p = cfg.model.particles
+    p.image_size, p.patch_size, p.n_particles, p.n_render = 64, 8, 64, 12
+    p.mlp_hidden_dim = 128
+    cfg.model.world.dim, cfg.model.world.ctx_heads, cfg.model.world.dyn_heads = 128, 4, 4
+    cfg.model.world.ctx_layers = 2
+    cfg.train.lr = 3e-4
+    return cfg
+
+
+def _small_dlp() -> LpwmConfig:
+    cfg = _small()
     cfg.model.world.horizon = 1
     cfg.data.batch_size = 16
     return cfg
@@ -386,6 +408,8 @@ def _bench_small() -> LpwmConfig:
 PRESETS: dict[str, typing.Callable[[], LpwmConfig]] = {
     "tiny": _tiny,
     "tiny-dlp": _tiny_dlp,
+    "small": _small,
+    "small-dlp": _small_dlp,
     "bench-small": _bench_small,
 }
 
