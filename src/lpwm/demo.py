@@ -166,12 +166,14 @@ def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `lpwm demo`."""
+    from lpwm.eval_cli import wrap
+
     p = subparsers.add_parser(
         "demo", help="make data, train the tiny preset on the CPU, evaluate, write a report",
-        description="The end-to-end demo: the balls-stochastic dataset, the tiny preset trained "
+        description=wrap("The end-to-end demo: the balls-stochastic dataset, the tiny preset trained "
                     "for --minutes, the evaluation against the copy-last-frame baseline, the "
                     "decomposition picture, a rollout video and the HTML report (DIR/run/report.html). "
-                    "About 11 minutes on a 2-core CPU with the defaults.",
+                    "About 11 minutes on a 2-core CPU with the defaults."),
         epilog="example:\n  lpwm demo --out runs/demo\n  lpwm demo --out /tmp/demo --quick",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     d = DemoPlan()

@@ -14,9 +14,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 from pathlib import Path
 
 CKPT_HELP = "a run folder (its checkpoint chosen by --which) or a checkpoint folder"
+
+
+def wrap(text: str) -> str:
+    """A help description wrapped to 88 columns (the raw formatter keeps the examples' layout)."""
+    return textwrap.fill(text, 88)
 
 
 def _common(p: argparse.ArgumentParser, data_required: bool = True) -> None:
@@ -34,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "eval", help="video-prediction metrics of a checkpoint (PSNR, SSIM, LPIPS, FVD)",
-        formatter_class=raw, description=(
+        formatter_class=raw, description=wrap(
             "The paper's protocol (reference-spec 4): latent-action-conditioned prediction of the "
             "first COND+PRED frames of every episode of the split; PSNR, SSIM and LPIPS over the "
             "PRED predicted frames (mean ± std over all frames), beside the copy-last-frame "
@@ -59,7 +65,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "generate", help="rollout video: ground truth | latent-action conditioned | sampled",
-        formatter_class=raw, description=(
+        formatter_class=raw, description=wrap(
             "Roll the world model out from the first COND frames of an episode (or from one "
             "image) for HORIZON frames and save a video with the ground truth, the "
             "latent-action-conditioned prediction and the policy rollout(s) side by side."),
@@ -86,10 +92,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "viz", help="decomposition picture of a DLP or LPWM checkpoint",
-        description="One PNG: input, keypoint proposals, particles, reconstruction, boxes from "
+        description=wrap("One PNG: input, keypoint proposals, particles, reconstruction, boxes from "
                     "scales and from masks, segmentation, foreground and background (rows) for "
                     "frames of the split (columns): frame 0 of successive episodes for a DLP "
-                    "model, the first T+1 frames of an episode for LPWM.",
+                    "model, the first T+1 frames of an episode for LPWM."),
         epilog="example:\n  lpwm viz runs/tiny --data data/balls --out runs/tiny/viz/decomposition.png",
         formatter_class=raw)
     _common(p)
@@ -102,8 +108,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "report", help="self-contained HTML report of a run folder",
-        description="Write RUN/report.html: loss curves (inline SVG), evaluation tables, pictures "
-                    "and videos, embedded so that the page opens offline.",
+        description=wrap("Write RUN/report.html: loss curves (inline SVG), evaluation tables, "
+                         "pictures and videos, embedded so that the page opens offline."),
         epilog="example:\n  lpwm report runs/tiny", formatter_class=raw)
     p.add_argument("run", type=Path, metavar="RUN", help="run folder")
     p.add_argument("--out", type=Path, metavar="FILE", help="output file (default RUN/report.html)")
@@ -287,12 +293,11 @@ def viz_frames(data: Path, split: str, cfg, episode: int, count: int):
         n = min(count, cfg.model.world.horizon + 1, int(item["valid"].sum()))
         x = collate([item]).images()[:, :n]  # [1, n, V, 3, H, W]
         return x.transpose(1, 2).flatten(0, 1)
-    frames = []
-    e = episode
-    while len(frames) < count and e < len(ds):
-        frames.append(collate([ds[e]]).images()[0, 0])  # [V, 3, H, W], first frame
+    frames, e = [], episode
+    while len(frames) * cfg.model.particles.n_views < count and e < len(ds):
+        frames.append(collate([ds[e]]).images()[0, 0])  # [V, 3, H, W]: the first frame, all views
         e += 1
-    return torch.cat(frames)[:count][:, None]  # [N, 1, 3, H, W]
+    return torch.cat(frames)[:, None]  # [N*V, 1, 3, H, W]
 
 
 def run_viz(args: argparse.Namespace) -> int:
