@@ -339,26 +339,29 @@ def dvae_elbo(out: DVAEOutput, x: torch.Tensor, cfg: LossConfig, warmup: bool = 
 # presets
 
 
-def _dvae_from(name: str, feat_dim: int) -> LpwmConfig:
+def _dvae_from(name: str, feat_dim: int, base_ch: int, ch_mult: tuple[int, ...]) -> LpwmConfig:
     """The LPWM preset `name` with the DVAE's patch grid: f = patch_size, M = (H/f)^2 patches
-    of `feat_dim` latents, the CNN of the background encoder's widths."""
+    of `feat_dim` latents, a CNN of widths base_ch * ch_mult (chosen so that the parameter
+    count is close to the LPWM preset's, as the paper's baseline)."""
     cfg = copy.deepcopy(get_preset(name))
     p = cfg.model.particles
     cfg.model.kind = "dvae"
-    p.feat_dim = feat_dim
+    p.feat_dim, p.bg_base_ch, p.bg_ch_mult = feat_dim, base_ch, tuple(ch_mult)
     p.n_particles = (p.image_size // p.patch_size) ** 2
     check_dvae_config(p)
     return cfg
 
 
 def _dvae_tiny() -> LpwmConfig:
-    """Next to "tiny": 64x64, f = 8 (M = 64 patches), d_p = 16, D = 64."""
-    return _dvae_from("tiny", 16)
+    """Next to "tiny" (1.0M parameters): 64x64, f = 8 (M = 64 patches), d_p = 16, D = 64;
+    0.9M parameters."""
+    return _dvae_from("tiny", 16, 32, (1, 1, 2, 2))
 
 
 def _dvae_small() -> LpwmConfig:
-    """Next to "bench-small": 64x64, f = 8 (M = 64 patches), d_p = 32, D = 128."""
-    return _dvae_from("bench-small", 32)
+    """Next to "bench-small" (7.0M parameters): 64x64, f = 8 (M = 64 patches), d_p = 32,
+    D = 128; 6.6M parameters."""
+    return _dvae_from("bench-small", 32, 64, (1, 2, 2, 4))
 
 
 register_preset("dvae-tiny", _dvae_tiny)
