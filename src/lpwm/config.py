@@ -363,12 +363,15 @@ def _tiny() -> LpwmConfig:
                       train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200))
 
 
-def _tiny_dlp() -> LpwmConfig:
-    """Single-image DLPv3 at the tiny size (horizon 1: frames are independent images)."""
-    cfg = _tiny()
+def _single_image(cfg: LpwmConfig) -> LpwmConfig:
+    """The same particles as single-image DLPv3 (horizon 1: frames are independent images)."""
     cfg.model.world.horizon = 1
     cfg.data.batch_size = 16
     return cfg
+
+
+def _tiny_dlp() -> LpwmConfig:
+    return _single_image(_tiny())
 
 
 def _small() -> LpwmConfig:
@@ -384,10 +387,7 @@ def _small() -> LpwmConfig:
 
 
 def _small_dlp() -> LpwmConfig:
-    cfg = _small()
-    cfg.model.world.horizon = 1
-    cfg.data.batch_size = 16
-    return cfg
+    return _single_image(_small())
 
 
 def _bench_small() -> LpwmConfig:

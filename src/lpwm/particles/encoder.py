@@ -21,6 +21,13 @@ def _cnn_out_side(side: int, ch_mult: tuple[int, ...]) -> int:
     return side // 2 ** (len(ch_mult) - 1)
 
 
+def _glimpse_cnn(cfg: ParticleConfig) -> tuple[CNNEncoder, int]:
+    """The CNN shared by the attribute and appearance encoders, and its flattened output size."""
+    cnn = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult, cfg.obj_final_cnn_ch,
+                     pad_mode=cfg.pad_mode)
+    return cnn, cfg.obj_final_cnn_ch * _cnn_out_side(cfg.glimpse_size, cfg.obj_ch_mult) ** 2
+
+
 class KeypointProposals(nn.Module):
     """One keypoint per P x P patch from a small CNN and a spatial softmax (reference `DLPPrior`).
 
@@ -56,10 +63,7 @@ class AttributeEncoder(nn.Module):
     def __init__(self, cfg: ParticleConfig):
         super().__init__()
         self.cfg = cfg
-        s = cfg.glimpse_size
-        self.cnn = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult, cfg.obj_final_cnn_ch,
-                              pad_mode=cfg.pad_mode)
-        flat = cfg.obj_final_cnn_ch * _cnn_out_side(s, cfg.obj_ch_mult) ** 2
+        self.cnn, flat = _glimpse_cnn(cfg)
         hid = cfg.mlp_hidden_dim
         self.xy_head = mlp2(flat, hid, 4)
         self.scale_xy_head = mlp2(flat, hid, 4)
@@ -100,10 +104,7 @@ class AppearanceEncoder(nn.Module):
     def __init__(self, cfg: ParticleConfig):
         super().__init__()
         self.cfg = cfg
-        s = cfg.glimpse_size
-        self.cnn = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult, cfg.obj_final_cnn_ch,
-                              pad_mode=cfg.pad_mode)
-        flat = cfg.obj_final_cnn_ch * _cnn_out_side(s, cfg.obj_ch_mult) ** 2
+        self.cnn, flat = _glimpse_cnn(cfg)
         self.to_mu = mlp2(flat, cfg.mlp_hidden_dim, cfg.feat_dim)
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor, scale_logit: torch.Tensor):
