@@ -4,6 +4,14 @@
 Compositing (the reference's, equal to the paper's): α_l <- z_t,l · α_l; importance
 w_l = α_l σ(-z_d,l) / (Σ_k α_k σ(-z_d,k) + 1e-5); fg = Σ_l w_l α_l rgb_l; bg_mask = 1 - Σ_l w_l α_l;
 x̂ = bg_mask · x̂_bg + fg.
+
+Rendering (`render_boxes`, the default): a glimpse placed by the inverse affine transform with
+zero padding is zero outside the box centre ± s·(1 + 1/S) (normalised coordinates), so each
+particle is sampled only on a W_b x W_b pixel box around it (W_b from the largest scale in the
+batch) and the compositing sums are accumulated box by box with scatter_add. Nothing of size
+[N, L, ·, H, W] is kept for backward; the per-particle masks are still returned (scattered onto
+the canvas, differentiable) for the diagnostics. `place_glimpses` + `composite` is the plain
+full-canvas version (``ParticleDecoder.render_mode = "canvas"``), kept as the test oracle.
 """
 from __future__ import annotations
 
@@ -72,6 +80,11 @@ class BackgroundDecoder(nn.Module):
         return torch.tanh(out) if self.normalize_rgb else torch.sigmoid(out)
 
 
+def _pixel_centres(size: int, like: torch.Tensor) -> torch.Tensor:
+    """Normalised centres of `size` pixels (align_corners=False): [size]."""
+    return (torch.arange(size, dtype=like.dtype, device=like.device) * 2 + 1) / size - 1
+
+
 def place_glimpses(glimpses: torch.Tensor, pos: torch.Tensor, scale_logit: torch.Tensor,
                    image_size: int) -> torch.Tensor:
     """Inverse spatial transform of glimpses onto the canvas.
@@ -81,7 +94,7 @@ def place_glimpses(glimpses: torch.Tensor, pos: torch.Tensor, scale_logit: torch
     """
     n, l, c = glimpses.shape[:3]
     s = torch.sigmoid(scale_logit)
-    coords = (torch.arange(image_size, dtype=pos.dtype, device=pos.device) * 2 + 1) / image_size - 1
+    coords = _pixel_centres(image_size, pos)
     gy = (coords[None, None, :, None] - pos[..., 0, None, None]) / s[..., 0, None, None]
     gx = (coords[None, None, None, :] - pos[..., 1, None, None]) / s[..., 1, None, None]
     gy, gx = torch.broadcast_tensors(gy, gx)
@@ -115,23 +128,108 @@ def composite(canvas: torch.Tensor, transp: torch.Tensor, depth: torch.Tensor, b
     return bg_mask * bg + fg, masks, bg_mask, fg
 
 
+def box_side(scale_logit: torch.Tensor, glimpse: int, image_size: int) -> int:
+    """Side W_b in pixels of a box that holds the support of every placed glimpse.
+
+    The support of a glimpse of normalised scale s is |p - t| < s (1 + 1/S), i.e. fewer than
+    s (1 + 1/S) H + 1 pixel centres per axis; two more pixels absorb the rounding of the box's
+    integer start. Reads the largest scale on the host (one synchronisation per call).
+    """
+    s_max = float(torch.sigmoid(scale_logit.detach().max()))
+    if not math.isfinite(s_max):
+        return image_size
+    return min(image_size, math.ceil(s_max * (1 + 1 / glimpse) * image_size) + 3)
+
+
+def box_origins(pos: torch.Tensor, scale_logit: torch.Tensor, glimpse: int, image_size: int,
+                side: int) -> torch.Tensor:
+    """First pixel (row, col) of each particle's box: pos, scale_logit [N, L, 2] -> long [N, L, 2].
+
+    The first pixel whose centre can lie in the support, floor((t + 1) H/2 - 1/2 - r H/2) with
+    r = s (1 + 1/S), clamped so that the box stays on the canvas (it then still covers the
+    support's part on the canvas).
+    """
+    with torch.no_grad():
+        r = torch.sigmoid(scale_logit) * (1 + 1 / glimpse)
+        first = torch.floor((pos + 1) * (image_size / 2) - 0.5 - r * (image_size / 2))
+        first = torch.nan_to_num(first, nan=0.0, posinf=0.0, neginf=0.0)
+        return first.clamp(0, image_size - side).long()
+
+
+def render_boxes(glimpses: torch.Tensor, pos: torch.Tensor, scale_logit: torch.Tensor,
+                 transp: torch.Tensor, depth: torch.Tensor, bg: torch.Tensor,
+                 side: int | None = None):
+    """Placement and compositing on per-particle boxes; equal to
+    ``composite(place_glimpses(glimpses, pos, scale_logit, H), transp, depth, bg)``.
+
+    glimpses [N, L, 1+C, S, S] (α, then RGB), pos/scale_logit [N, L, 2], transp/depth [N, L, 1],
+    bg [N, C, H, W]; side: box side W_b (default `box_side`). Returns (rec [N, C, H, W],
+    alpha_masks [N, L, 1, H, W], bg_mask [N, 1, H, W], fg [N, C, H, W]).
+
+    Inside a box the sampling grid is the plain version's (the same canvas coordinates, the
+    same arithmetic), so the placed values are identical; the sums over particles are
+    scatter_adds over the boxes in particle order. Memory kept for backward is O(N L W_b^2).
+    """
+    n, l, c1 = glimpses.shape[:3]
+    hw = bg.shape[-1]
+    s_gl = glimpses.shape[-1]
+    if side is None:
+        side = box_side(scale_logit, s_gl, hw)
+    org = box_origins(pos, scale_logit, s_gl, hw, side)  # [N, L, 2]
+    ar = torch.arange(side, device=pos.device)
+    rows, cols = org[..., 0, None] + ar, org[..., 1, None] + ar  # [N, L, W_b]
+    coords = _pixel_centres(hw, pos)
+    s = torch.sigmoid(scale_logit)
+    gy = (coords[rows][..., :, None] - pos[..., 0, None, None]) / s[..., 0, None, None]
+    gx = (coords[cols][..., None, :] - pos[..., 1, None, None]) / s[..., 1, None, None]
+    gy, gx = torch.broadcast_tensors(gy, gx)
+    grid = torch.stack([gx, gy], -1).reshape(n * l, side, side, 2)
+    box = F.grid_sample(glimpses.reshape(n * l, c1, s_gl, s_gl), grid, mode="bilinear",
+                        padding_mode="zeros", align_corners=False).reshape(n, l, c1, side * side)
+    # flat canvas index of every box pixel, particle-major: [N, L * W_b^2]
+    idx = (rows[..., :, None] * hw + cols[..., None, :]).reshape(n, l * side * side)
+    alpha = box[:, :, 0] * transp  # [N, L, W_b^2]
+    imp = alpha * torch.sigmoid(-depth)
+    flat = imp.new_zeros(n, hw * hw)
+    imp_sum = flat.scatter_add(1, idx, imp.reshape(n, -1))
+    w = imp / (imp_sum.gather(1, idx).reshape(n, l, -1) + 1e-5)
+    masks = w * alpha  # [N, L, W_b^2]
+    c = c1 - 1
+    fg_box = (masks[:, :, None] * box[:, :, 1:]).transpose(1, 2).reshape(n, c, -1)
+    fg = bg.new_zeros(n, c, hw * hw).scatter_add(2, idx[:, None].expand(-1, c, -1), fg_box)
+    bg_mask = 1 - flat.scatter_add(1, idx, masks.reshape(n, -1))
+    alpha_masks = masks.new_zeros(n, l, hw * hw).scatter(2, idx.view(n, l, -1), masks)
+    fg = fg.view(n, c, hw, hw)
+    bg_mask = bg_mask.view(n, 1, hw, hw)
+    return bg_mask * bg + fg, alpha_masks.view(n, l, 1, hw, hw), bg_mask, fg
+
+
 class ParticleDecoder(nn.Module):
     """Renders frames from L particles and a background latent.
 
     forward(pos, scale, feat, transp, depth [N, L, ·], bg [N, d_bg]) -> Rendering.
+
+    render_mode: "box" (`render_boxes`, default) or "canvas" (`place_glimpses` + `composite`);
+    both give the same Rendering up to float rounding.
     """
 
-    def __init__(self, cfg: ParticleConfig):
+    def __init__(self, cfg: ParticleConfig, render_mode: str = "box"):
         super().__init__()
         self.cfg = cfg
         self.particle_dec = GlimpseDecoder(cfg)
         self.bg_dec = BackgroundDecoder(cfg)
+        if render_mode not in ("box", "canvas"):
+            raise ValueError(f"render_mode={render_mode!r}: expected 'box' or 'canvas'")
+        self.render_mode = render_mode
 
     def forward(self, pos, scale, feat, transp, depth, bg) -> Rendering:
         n, l = pos.shape[:2]
         s = self.cfg.glimpse_size
         gl = self.particle_dec(feat.reshape(n * l, -1)).reshape(n, l, -1, s, s)
-        canvas = place_glimpses(gl, pos, scale, self.cfg.image_size)
         bg_img = self.bg_dec(bg)
-        rec, masks, bg_mask, fg = composite(canvas, transp, depth, bg_img)
+        if self.render_mode == "canvas":
+            canvas = place_glimpses(gl, pos, scale, self.cfg.image_size)
+            rec, masks, bg_mask, fg = composite(canvas, transp, depth, bg_img)
+        else:
+            rec, masks, bg_mask, fg = render_boxes(gl, pos, scale, transp, depth, bg_img)
         return Rendering(rec=rec, glimpses=gl, alpha_masks=masks, bg_mask=bg_mask, fg=fg, bg=bg_img)
