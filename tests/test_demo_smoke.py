@@ -33,13 +33,13 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
 
 
 def test_demo_reuses_its_dataset(tmp_path):
-    plan = DemoPlan(episodes=10, frames=12, image_size=32)
+    plan = DemoPlan(episodes=10, frames=12)
     said = []
-    _make_data(plan, tmp_path / "data", said.append)
-    _make_data(plan, tmp_path / "data", said.append)
+    _make_data(plan, tmp_path / "data", 32, said.append)
+    _make_data(plan, tmp_path / "data", 32, said.append)
     assert said[0].startswith("[1/5] generating") and said[1].startswith("[1/5] reusing")
-    _make_data(DemoPlan(episodes=10, frames=13, image_size=32), tmp_path / "data", said.append)
-    assert said[2].startswith("[1/5] generating")  # another size: made again
+    _make_data(plan, tmp_path / "data", 16, said.append)
+    assert said[2].startswith("[1/5] generating")  # another image size: made again
 
 
 @pytest.mark.parametrize("args, message", [
@@ -47,6 +47,7 @@ def test_demo_reuses_its_dataset(tmp_path):
     (["--episodes", "3"], "at least 10"),
     (["--steps", "0"], "--steps 0"),
     (["--frames", "5"], "at least 12 frames"),
+    (["--preset", "nope"], "unknown preset 'nope'"),
 ])
 def test_demo_bad_arguments(tmp_path, capsys, args, message):
     assert lpwm_main(["demo", "--out", str(tmp_path / "d")] + args) == 2

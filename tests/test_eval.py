@@ -26,12 +26,11 @@ COND, PRED = 2, 8
 torch.set_num_threads(1)  # the machines running the tests are shared
 
 
-def make_micro_run(root: Path, horizon: int = 4, seed: int = 0, image_size: int = 32,
-                   world: dict | None = None) -> Path:
+def make_micro_run(root: Path, horizon: int = 4, seed: int = 0, world: dict | None = None) -> Path:
     """A run folder with one checkpoint of a micro model (`world` overrides model.world keys)
     whose weights are perturbed, so that the zero-initialised heads do not make every rollout
     the same; returns the run folder."""
-    cfg = micro_config(image_size)
+    cfg = micro_config()
     cfg.model.world.horizon = horizon
     for k, v in (world or {}).items():
         setattr(cfg.model.world, k, v)

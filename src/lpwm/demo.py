@@ -1,15 +1,15 @@
 """`lpwm demo --out DIR` (what `make demo` runs): data -> training -> evaluation -> pictures.
 
-1. DIR/data: the built-in stochastic bouncing-balls dataset (`balls-stochastic`, 64x64), reused
-   when a previous demo made the same one;
+1. DIR/data: the built-in stochastic bouncing-balls dataset (`balls-stochastic`, at the preset's
+   image size), reused when a previous demo made the same one;
 2. DIR/run: the `tiny` preset trained on the CPU by `lpwm.train.trainer.Trainer` for a bounded
    time (`train.max_minutes`; the run folder of a previous demo is replaced);
 3. DIR/run/eval.json: the evaluation protocol (latent-action-conditioned prediction, PSNR/SSIM
    over the predicted frames) beside the copy-last-frame baseline;
 4. DIR/run/viz/decomposition.png, DIR/run/videos/rollout.{gif,mp4} and DIR/run/report.html.
 
-With the default 9 training minutes the whole demo takes about 11 minutes on a 2-core machine.
-`--quick` swaps in a micro model on 32x32 frames and a handful of steps (a smoke test, seconds).
+With the default training time the whole demo takes about DEMO_MINUTES + 1 minutes on a 2-core
+machine. `--quick` swaps in a micro model and a handful of steps (a smoke test, seconds).
 """
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ from lpwm.config import LpwmConfig, get_preset
 
 GENERATOR = "balls-stochastic"
 COND, PRED = 4, 8  # evaluation: 4 conditioning frames (T = 4 allows up to 5), 8 predicted
+DEMO_MINUTES = 10.0
 
 
 @dataclass
@@ -32,8 +33,8 @@ class DemoPlan:
 
     episodes: int = 240
     frames: int = 24
-    image_size: int = 64
-    minutes: float = 9.0
+    preset: str = "tiny"
+    minutes: float = DEMO_MINUTES
     steps: int = 100_000  # the time limit ends training first
     seed: int = 0
     quick: bool = False
@@ -54,13 +55,12 @@ class DemoResult:
     seconds: dict = field(default_factory=dict)
 
 
-def micro_config(image_size: int = 32) -> LpwmConfig:
-    """A very small LPWM (about 0.25M parameters) on 32x32 frames: the `tiny` preset with
-    M = 16 proposals, L = 4 rendered, 8-channel CNNs, D = 32. For smoke tests."""
+def micro_config() -> LpwmConfig:
+    """A very small LPWM (about 0.25M parameters) on 32x32 frames, for smoke tests: the `tiny`
+    preset with M = 16 proposals (8-pixel patches), L = 4 rendered, 8-channel CNNs, D = 32."""
     cfg = get_preset("tiny")
     p, w = cfg.model.particles, cfg.model.world
-    p.image_size, p.patch_size, p.n_particles, p.n_render = image_size, 8, (image_size // 8) ** 2, 4
-    p.bg_res_from_fc = 4
+    p.image_size, p.patch_size, p.n_particles, p.n_render, p.bg_res_from_fc = 32, 8, 16, 4, 4
     p.obj_base_ch = p.obj_final_cnn_ch = p.bg_base_ch = p.bg_final_cnn_ch = 8
     p.mlp_hidden_dim = 32
     w.dim, w.ctx_layers, w.dyn_layers = 32, 1, 1
@@ -69,8 +69,9 @@ def micro_config(image_size: int = 32) -> LpwmConfig:
 
 
 def demo_config(plan: DemoPlan, data: Path) -> LpwmConfig:
-    """The training config of the demo: `tiny` (or `micro_config` with --quick), time-limited."""
-    cfg = micro_config(plan.image_size) if plan.quick else get_preset("tiny")
+    """The training config of the demo: the plan's preset (`micro_config` with --quick),
+    time-limited."""
+    cfg = micro_config() if plan.quick else get_preset(plan.preset)
     cfg.data.path = str(data)
     cfg.train.steps = plan.steps
     cfg.train.max_minutes = plan.minutes
@@ -81,15 +82,16 @@ def demo_config(plan: DemoPlan, data: Path) -> LpwmConfig:
     return cfg.validate()
 
 
-def _make_data(plan: DemoPlan, data: Path, log: Callable[[str], None]) -> None:
-    """Generate the dataset unless `data` already holds this very one."""
+def _make_data(plan: DemoPlan, data: Path, image_size: int, log: Callable[[str], None]) -> None:
+    """Generate the dataset (frames of image_size pixels) unless `data` already holds this
+    very one."""
     from lpwm.data.format import DataError, read_index
     from lpwm.data.generators import generate
 
     try:
         meta = read_index(data).get("meta", {})
         same = (meta.get("generator") == GENERATOR and meta.get("seed") == plan.seed
-                and meta.get("image_size") == plan.image_size and meta.get("frames") == plan.frames
+                and meta.get("image_size") == image_size and meta.get("frames") == plan.frames
                 and sum(len(s["episodes"]) for s in read_index(data)["splits"].values()) == plan.episodes)
     except (DataError, FileNotFoundError, OSError, KeyError):
         same = False
@@ -97,8 +99,8 @@ def _make_data(plan: DemoPlan, data: Path, log: Callable[[str], None]) -> None:
         log(f"[1/5] reusing the dataset in {data}")
         return
     log(f"[1/5] generating {plan.episodes} {GENERATOR} episodes of {plan.frames} frames "
-        f"({plan.image_size}x{plan.image_size}) in {data}")
-    generate(GENERATOR, data, episodes=plan.episodes, frames=plan.frames, image_size=plan.image_size,
+        f"({image_size}x{image_size}) in {data}")
+    generate(GENERATOR, data, episodes=plan.episodes, frames=plan.frames, image_size=image_size,
              seed=plan.seed, overwrite=True, progress=False)
 
 
@@ -121,12 +123,12 @@ def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
     out = Path(out)
     data, run = out / "data", out / "run"
     seconds, t0 = {}, time.monotonic()
-    _make_data(plan, data, log)
+    cfg = demo_config(plan, data)
+    _make_data(plan, data, cfg.model.particles.image_size, log)
     seconds["data"] = time.monotonic() - t0
 
     t = time.monotonic()
-    cfg = demo_config(plan, data)
-    log(f"[2/5] training {'a micro model' if plan.quick else 'the tiny preset'} for at most "
+    log(f"[2/5] training {'a micro model' if plan.quick else 'the ' + plan.preset + ' preset'} for at most "
         f"{plan.minutes:g} min / {plan.steps} steps in {run}")
     trainer = Trainer(cfg, run, overwrite=True, progress=progress, tensorboard=False)
     result = trainer.fit()
@@ -170,22 +172,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "demo", help="make data, train the tiny preset on the CPU, evaluate, write a report",
-        description=wrap("The end-to-end demo: the balls-stochastic dataset, the tiny preset trained "
-                    "for --minutes, the evaluation against the copy-last-frame baseline, the "
-                    "decomposition picture, a rollout video and the HTML report (DIR/run/report.html). "
-                    "About 11 minutes on a 2-core CPU with the defaults."),
+        description=wrap("The end-to-end demo: the balls-stochastic dataset, a preset (tiny) trained "
+                         "for --minutes, the evaluation against the copy-last-frame baseline, the "
+                         "decomposition picture, a rollout video and the HTML report "
+                         f"(DIR/run/report.html). About {DEMO_MINUTES + 1:g} minutes on a 2-core "
+                         "CPU with the defaults."),
         epilog="example:\n  lpwm demo --out runs/demo\n  lpwm demo --out /tmp/demo --quick",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     d = DemoPlan()
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="demo folder (data/ and run/)")
+    p.add_argument("--preset", default=d.preset, help=f"model preset (default {d.preset})")
     p.add_argument("--minutes", type=float, default=d.minutes,
                    help=f"training time limit in minutes (default {d.minutes:g})")
     p.add_argument("--steps", type=int, default=None, help="training steps at most (default: the time decides)")
     p.add_argument("--episodes", type=int, default=None, help=f"episodes to generate (default {d.episodes})")
-    p.add_argument("--frames", type=int, default=d.frames, help=f"frames per episode (default {d.frames})")
+    p.add_argument("--frames", type=int, default=None, help=f"frames per episode (default {d.frames})")
     p.add_argument("--seed", type=int, default=0, help="seed of the data and the training")
     p.add_argument("--quick", action="store_true",
-                   help="micro model, 32x32 frames, 12 episodes, 3 steps: a smoke test")
+                   help=f"micro model, 12 episodes of {COND + PRED} frames, 3 steps: a smoke test")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run_demo_cli)
 
@@ -198,15 +202,12 @@ def run_demo_cli(args: argparse.Namespace) -> int:
         raise ValueError(f"--steps {args.steps}: must be >= 1")
     if args.episodes is not None and args.episodes < 10:
         raise ValueError(f"--episodes {args.episodes}: need at least 10 (so that the test split has one)")
-    plan = DemoPlan(minutes=args.minutes, frames=args.frames, seed=args.seed, quick=args.quick)
+    plan = DemoPlan(preset=args.preset, minutes=args.minutes, seed=args.seed, quick=args.quick)
     if args.quick:
-        plan.episodes, plan.image_size, plan.steps, plan.frames = 12, 32, 3, max(args.frames, COND + PRED)
-        if args.frames == DemoPlan().frames:
-            plan.frames = COND + PRED
-    if args.episodes is not None:
-        plan.episodes = args.episodes
-    if args.steps is not None:
-        plan.steps = args.steps
+        plan.episodes, plan.steps, plan.frames = 12, 3, COND + PRED
+    for name in ("episodes", "steps", "frames"):
+        if getattr(args, name) is not None:
+            setattr(plan, name, getattr(args, name))
     run_demo(args.out, plan, progress=not args.no_progress,
              log=lambda s: print(s, file=sys.stdout, flush=True))
     return 0
