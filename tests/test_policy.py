@@ -277,3 +277,15 @@ def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path):
     assert rep["policy"]["kind"] == "lpwm" and rep["policy"]["controller"]["horizon"] == 2
     assert lpwm_main(["policy", "eval", str(pol), "--baseline", "gcbc", "--env", "pusher",
                       "--episodes", "1"]) == 2  # a clear error: not a GCBC policy
+
+
+def test_goal_and_observation_layouts():
+    from lpwm.policy.evaluate import as_views, episode_seed, goal_of
+
+    img = np.zeros((8, 8, 3), np.uint8)
+    assert as_views(img).shape == (1, 8, 8, 3)  # OGBench: one view
+    assert goal_of({"goal": img}).shape == (1, 8, 8, 3)
+    assert goal_of({"goal_image": np.zeros((2, 8, 8, 3), np.uint8)}).shape == (2, 8, 8, 3)
+    with pytest.raises(ValueError, match="no goal image"):
+        goal_of({"goal": np.zeros(10)})  # a state-based OGBench goal
+    assert episode_seed(0, 0, 0) != episode_seed(0, 0, 1) != episode_seed(1, 0, 0)
