@@ -135,16 +135,23 @@ def _clip(b: int, f: int, pcfg, device):
 
 
 def _rollout_fn(model, clip, horizon: int, mode: str, device, run_mode: str, use_cache):
-    kw = {}
-    if use_cache is not None:
-        if "use_cache" not in inspect.signature(model.rollout).parameters:
+    """A closure running one rollout; use_cache None keeps `model.rollout`'s default, else the
+    library's `lpwm.rollout.rollout(..., use_cache=...)` is called."""
+    if use_cache is None:
+        def call():
+            return model.rollout(clip, cond=1, horizon=horizon, mode=mode, deterministic=True)
+    else:
+        from lpwm import rollout as lr
+        if "use_cache" not in inspect.signature(lr.rollout).parameters:
             raise SystemExit("bench: this lpwm has no rollout(use_cache=...) switch")
-        kw["use_cache"] = use_cache
+
+        def call():
+            return lr.rollout(model, clip, 1, horizon, mode, True, None, None, None,
+                              use_cache=use_cache)
 
     def run():
         with _autocast(device, run_mode):
-            out = model.rollout(clip, cond=1, horizon=horizon, mode=mode, deterministic=True, **kw)
-        return out.frames
+            return call().frames
     return run
 
 

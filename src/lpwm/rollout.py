@@ -3,7 +3,20 @@
 `rollout(model, clip, cond, horizon, mode)` follows the reference's `sample_from_x`: the `cond`
 first frames are encoded with means; latent actions inside the conditioning window come from the
 inverse head; later ones from the latent policy ("policy") or from the inverse head on the
-ground-truth clip ("latent_action"); the context and dynamics see the last <= T frames.
+ground-truth clip ("latent_action"); the context and dynamics see the last <= T frames (the
+inverse head on ground truth sees the last <= T+1, the frame it explains included).
+
+Caching (``use_cache=True``, the default). Temporal attention is causal and spatial attention is
+per frame, so while a window keeps its first frame (history <= T frames) each step runs only the
+new frame through the context and dynamics transformers (`step` with a `KVCache`). Once the
+window slides, every frame's index in the window changes, and with it its absolute temporal
+embedding, which enters every layer through AdaLN: the cached keys/values are then stale and
+the window is recomputed in full, exactly as the reference does (there is no exact re-indexing:
+a frame's hidden state at every layer depends on its position). In "latent_action" mode the
+ground-truth frames are encoded once; the inverse head's windows that start at frame 0 are all
+prefixes of one sequence, so a single causal pass gives all of them, and the sliding windows
+(all T+1 frames long) are batched into a few calls. ``use_cache=False`` runs the plain loop
+(the reference's order of work) and gives the same result up to float rounding.
 """
 from __future__ import annotations
 
@@ -12,7 +25,14 @@ from typing import Optional
 
 import torch
 
+from lpwm.nn.transformer import KVCache
 from lpwm.world_model import WorldModel, sample_gauss
+
+# state order of ContextModule / DynamicsModule, and of the decoder
+_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")
+_DEC_KEYS = ("z_pos", "z_scale", "z_feat", "z_transp", "z_depth", "z_bg")
+# the most frames (batch x window length) one batched ground-truth context call may hold
+_GT_FRAMES_PER_CALL = 512
 
 
 @dataclass
@@ -35,12 +55,22 @@ class Rollout:
     goal_proj: Optional[torch.Tensor] = None
 
 
-def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actions, lang, goal):
+@torch.no_grad()
+def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actions, lang, goal,
+            use_cache: bool = True) -> Rollout:
     """Reference `sample_from_x` semantics (reference-spec 3 and fixtures README 4.6), with each
-    ground-truth frame encoded once instead of once per step."""
+    ground-truth frame encoded once instead of once per step.
+
+    clip [B, F, C, H, W] (views folded into B, view inner); actions [B, >=cond+horizon, A]
+    (padded with its last action when shorter); lang [B, K, E]; goal [B, C, H, W].
+    use_cache: KV-cached steps and batched ground-truth context (module docstring); False runs
+    the plain per-step recomputation.
+    """
     T = model.cfg.world.horizon
     if not 1 <= cond <= T + 1:
         raise ValueError(f"cond={cond} must be in [1, T+1={T + 1}]")
+    if horizon < 0:
+        raise ValueError(f"horizon={horizon} must be >= 0")
     need = cond + horizon if mode == "latent_action" else cond
     if clip.shape[1] < need:
         raise ValueError(f"clip has {clip.shape[1]} frames; mode={mode!r} with cond={cond} and "
@@ -50,41 +80,161 @@ def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actio
         actions = torch.cat([actions, actions[:, -1:].expand(-1, n_total - actions.shape[1], -1)], 1)
     goal_proj = model.goal_projection(goal) if goal is not None else None
     gt = model.encode(clip[:, :need], deterministic=True)
-    keys = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")
-    hist = {k: getattr(gt, k)[:, :cond] for k in keys}
+    run = _generate_cached if use_cache else _generate_plain
+    hist, z_ctx = run(model, gt, cond, n_total, mode, deterministic, actions, lang, goal_proj)
+    cond_rend = model.decode_selected(*(hist[k][:, :cond] for k in _DEC_KEYS), gt.render_idx[:, :cond])
+    frames = [cond_rend.rec]
+    idx = WorldModel.generated_render_idx(hist["z_transp"][:, cond:], model.cfg.particles.n_render)
+    if horizon > 0:
+        gen = model.decode_selected(*(hist[k][:, cond:] for k in _DEC_KEYS), idx)
+        frames.append(gen.rec)
+    return Rollout(frames=torch.cat(frames, 1), z_context=z_ctx, render_idx_generated=idx,
+                   cond_render_idx=gt.render_idx[:, :cond], goal_proj=goal_proj, **hist)
+
+
+def _new_frame(d) -> dict[str, torch.Tensor]:
+    """The generated particles of a one-frame `DynamicsOut`: the means, z_t = Beta mean."""
+    return dict(z_pos=d.pos_mu, z_scale=d.scale_mu, z_depth=d.depth_mu, z_feat=d.feat_mu,
+                z_bg=d.bg_mu, z_transp=(d.transp_a / (d.transp_a + d.transp_b))[..., None])
+
+
+def _generate_plain(model, gt, cond, n_total, mode, deterministic, actions, lang, goal_proj):
+    """The reference's loop: every step reruns the context and dynamics over its whole window.
+    Returns (states {key: [B, n_total, ...]}, z_context [B, n_total-1, M+1, d_c])."""
+    T = model.cfg.world.horizon
+    hist = {k: getattr(gt, k)[:, :cond] for k in _KEYS}
 
     def ctx_on(states, lo, hi):
-        return model.context(*(states[k][:, lo:hi] for k in ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")),
-                             actions=None if actions is None else actions[:, lo:hi], lang=lang, goal_proj=goal_proj)
+        return model.context(*(states[k][:, lo:hi] for k in _KEYS),
+                             actions=None if actions is None else actions[:, lo:hi], lang=lang,
+                             goal_proj=goal_proj)
 
     c0 = ctx_on(hist, 0, cond)
     z_ctx = [sample_gauss(c0.post_mu, c0.post_logvar, deterministic)[:, 1:cond]]  # transitions 0..cond-2
     if mode == "latent_action":
-        gts = {k: getattr(gt, k) for k in keys}
+        gts = {k: getattr(gt, k) for k in _KEYS}
         for n in range(cond - 1, n_total - 1):
-            lo = max(0, n + 1 - T)
-            c = ctx_on(gts, lo, n + 2)
+            c = ctx_on(gts, max(0, n + 1 - T), n + 2)
             z_ctx.append(sample_gauss(c.post_mu[:, -1:], c.post_logvar[:, -1:], deterministic))
-    z_ctx = torch.cat(z_ctx, 1) if z_ctx[0].shape[1] or len(z_ctx) > 1 else z_ctx[0]
-    gen_idx = []
+    z_ctx = torch.cat(z_ctx, 1)
     for n in range(cond - 1, n_total - 1):
         lo = max(0, n + 1 - T)
         if mode == "policy":
             c = ctx_on(hist, lo, n + 1)
             z_new = sample_gauss(c.prior_mu[:, -1:], c.prior_logvar[:, -1:], deterministic)
             z_ctx = torch.cat([z_ctx, z_new], 1)
-        d = model.dynamics(*(hist[k][:, lo:n + 1] for k in keys), z_ctx[:, lo:n + 1]).last()
-        new = dict(z_pos=d.pos_mu, z_scale=d.scale_mu, z_depth=d.depth_mu, z_feat=d.feat_mu, z_bg=d.bg_mu,
-                   z_transp=(d.transp_a / (d.transp_a + d.transp_b))[..., None])
-        hist = {k: torch.cat([hist[k], new[k]], 1) for k in keys}
-    cond_rend = model.decode_selected(*(hist[k][:, :cond] for k in ("z_pos", "z_scale", "z_feat", "z_transp", "z_depth", "z_bg")),
-                                      gt.render_idx[:, :cond])
-    frames = [cond_rend.rec]
-    idx = WorldModel.generated_render_idx(hist["z_transp"][:, cond:], model.cfg.particles.n_render)
-    if horizon > 0:
-        gen = model.decode_selected(*(hist[k][:, cond:] for k in ("z_pos", "z_scale", "z_feat", "z_transp", "z_depth", "z_bg")), idx)
-        frames.append(gen.rec)
-    return Rollout(frames=torch.cat(frames, 1), z_context=z_ctx, render_idx_generated=idx,
-                   cond_render_idx=gt.render_idx[:, :cond], goal_proj=goal_proj, **hist)
+        d = model.dynamics(*(hist[k][:, lo:n + 1] for k in _KEYS), z_ctx[:, lo:n + 1]).last()
+        new = _new_frame(d)
+        hist = {k: torch.cat([hist[k], new[k]], 1) for k in _KEYS}
+    return hist, z_ctx
 
 
+def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lang, goal_proj):
+    """`_generate_plain` with KV-cached steps while the windows grow, and the ground-truth
+    context batched (module docstring). Same returns. The loop only slices and writes into
+    preallocated tensors: nothing in it waits for the device."""
+    T = model.cfg.world.horizon
+    ctx, dyn = model.context, model.dynamics
+    hist = {}
+    for k in _KEYS:
+        g = getattr(gt, k)
+        hist[k] = g.new_empty(g.shape[0], n_total, *g.shape[2:])
+        hist[k][:, :cond] = g[:, :cond]
+
+    def acts(lo, hi):
+        return None if actions is None else actions[:, lo:hi]
+
+    def frames(states, lo, hi):
+        return [states[k][:, lo:hi] for k in _KEYS]
+
+    gts = {k: getattr(gt, k) for k in _KEYS}
+    ctx_cache, ctx_lo = KVCache(), 0  # in policy mode: frames [ctx_lo, ctx_lo + length) of hist
+    if mode == "latent_action":
+        # one causal pass over the ground-truth prefix gives every window that starts at 0
+        n_pre = min(T + 1, n_total)
+        c0 = ctx(*frames(gts, 0, n_pre), actions=acts(0, n_pre), lang=lang, goal_proj=goal_proj)
+    else:
+        c0 = ctx(*frames(hist, 0, cond), actions=acts(0, cond), lang=lang, goal_proj=goal_proj,
+                 cache=ctx_cache if cond < T else None)
+    mu, lv = c0.post_mu, c0.post_logvar
+    z_ctx = mu.new_empty(mu.shape[0], n_total - 1, *mu.shape[2:])
+    z_ctx[:, :cond - 1] = sample_gauss(mu[:, :cond], lv[:, :cond], deterministic)[:, 1:cond]
+    steps = range(cond - 1, n_total - 1)
+    if mode == "latent_action":
+        slid = [n for n in steps if n + 1 > T]  # windows [n+1-T, n+2), all T+1 frames long
+        s_mu, s_lv = _gt_windows(model, gts, [n + 1 - T for n in slid], actions, lang, goal_proj)
+        for n in steps:  # in order, so the draws match the plain loop's
+            if n + 1 > T:
+                i = n - slid[0]
+                m, v = s_mu[:, i:i + 1], s_lv[:, i:i + 1]
+            else:
+                m, v = mu[:, n + 1:n + 2], lv[:, n + 1:n + 2]
+            z_ctx[:, n:n + 1] = sample_gauss(m, v, deterministic)
+
+    dyn_cache, dyn_lo = KVCache(), 0
+    for n in steps:
+        lo = max(0, n + 1 - T)
+        keep = lo == 0 and n + 1 < T  # the next window starts at 0 too: the cache stays valid
+        if mode == "policy":
+            if n == cond - 1 and lo == 0:  # the conditioning pass is this window
+                c = c0
+            elif lo == ctx_lo and ctx_cache.length == n - lo:
+                c = ctx.step(*frames(hist, n, n + 1), cache=ctx_cache, actions=acts(n, n + 1),
+                             lang=lang, goal_proj=goal_proj)
+            else:
+                ctx_cache, ctx_lo = KVCache(), lo
+                c = ctx(*frames(hist, lo, n + 1), actions=acts(lo, n + 1), lang=lang,
+                        goal_proj=goal_proj, cache=ctx_cache if keep else None)
+            z_ctx[:, n:n + 1] = sample_gauss(c.prior_mu[:, -1:], c.prior_logvar[:, -1:], deterministic)
+        if lo == dyn_lo and dyn_cache.length == n - lo:
+            d = dyn.step(*frames(hist, n, n + 1), z_ctx[:, n:n + 1], cache=dyn_cache)
+        else:
+            dyn_cache, dyn_lo = KVCache(), lo
+            d = dyn(*frames(hist, lo, n + 1), z_ctx[:, lo:n + 1],
+                    cache=dyn_cache if keep else None).last()
+        for k, t in _new_frame(d).items():
+            hist[k][:, n + 1] = t[:, 0]
+    return hist, z_ctx
+
+
+def _gt_windows(model, gts, starts, actions, lang, goal_proj):
+    """Inverse-head latent actions of the last frame of the ground-truth windows
+    [lo, lo + T + 1) for lo in `starts`, batched (views stay inner in the batch).
+
+    gts: states {key: [B*V, F, ...]}. Returns (mu, logvar), each [B*V, len(starts), M+1, d_c]
+    (empty along dim 1 when there are no windows).
+    """
+    T = model.cfg.world.horizon
+    v = model.cfg.particles.n_views
+    length = T + 1
+    bv = gts["z_pos"].shape[0]
+    per_call = max(1, _GT_FRAMES_PER_CALL // (bv * length))
+    mus, lvs = [], []
+    for i in range(0, len(starts), per_call):
+        los = starts[i:i + per_call]
+        w = len(los)
+
+        def windows(t):  # [B*V, F, ...] -> [B*w*V, length, ...], order (scene, window, view)
+            s = torch.stack([t[:, lo:lo + length] for lo in los], 1)  # [B*V, w, length, ...]
+            s = s.view(bv // v, v, *s.shape[1:]).transpose(1, 2)
+            return s.reshape(-1, *s.shape[3:])
+
+        gp = None
+        if goal_proj is not None:
+            gp = goal_proj[:, None].expand(-1, w, *goal_proj.shape[1:])
+            gp = gp.reshape(bv // v, v, w, *goal_proj.shape[1:]).transpose(1, 2).reshape(-1, *goal_proj.shape[1:])
+        lg = None if lang is None else lang[:bv // v].repeat_interleave(w, 0)
+        c = model.context(*(windows(gts[k]) for k in _KEYS),
+                          actions=None if actions is None else windows(actions), lang=lg,
+                          goal_proj=gp)
+
+        def last(t):  # [B*w*V, length, M+1, d] -> [B*V, w, M+1, d]
+            t = t[:, -1].reshape(bv // v, w, v, *t.shape[2:]).transpose(1, 2)
+            return t.reshape(bv, w, *t.shape[3:])
+        mus.append(last(c.post_mu))
+        lvs.append(last(c.post_logvar))
+    if not mus:
+        shape = (bv, 0, model.cfg.particles.n_particles + 1, model.cfg.world.context_dim)
+        empty = gts["z_pos"].new_empty(shape)
+        return empty, empty
+    return torch.cat(mus, 1), torch.cat(lvs, 1)

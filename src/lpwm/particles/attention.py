@@ -102,9 +102,10 @@ class AttentionHeads(nn.Module):
             self.bg_features_head.bias[bg_dim:] = math.log(0.001 ** 2)
 
     def forward(self, fg: torch.Tensor, bg: torch.Tensor):
-        d = self.depth_head(fg)
-        f = self.features_head(fg)
-        b = self.bg_features_head(self.bg_backbone(bg))
+        """fg [N, K, D], bg [N, D] -> six float32 tensors (float32 under bf16 autocast too)."""
+        d = self.depth_head(fg).float()
+        f = self.features_head(fg).float()
+        b = self.bg_features_head(self.bg_backbone(bg)).float()
         fd, bd = f.shape[-1] // 2, b.shape[-1] // 2
         return d[..., :1], d[..., 1:], f[..., :fd], f[..., fd:], b[..., :bd], b[..., bd:]
 

@@ -3,6 +3,9 @@
 
 Shapes: N images (frames folded into the batch), M proposals (one per patch), K particles
 given to a glimpse encoder, S glimpse side in pixels.
+
+Under bf16 autocast (fast mode) the CNNs and linear layers run in bf16 and every encoder returns
+float32 (`.float()` is a no-op in float32), so the posterior statistics stay in float32.
 """
 from __future__ import annotations
 
@@ -45,7 +48,7 @@ class KeypointProposals(nn.Module):
     def forward(self, x: torch.Tensor):
         n = x.shape[0]
         p = self.cfg.patch_size
-        heat = self.enc(extract_patches(x, p))  # [N*M_all, 1, h, w]
+        heat = self.enc(extract_patches(x, p)).float()  # [N*M_all, 1, h, w]
         heat = heat.reshape(n, -1, *heat.shape[-2:])
         kp_local, var = spatial_softmax(heat)
         kp = local_to_global(kp_local, self.cfg.image_size, p)
@@ -87,9 +90,9 @@ class AttributeEncoder(nn.Module):
         fixed = torch.full_like(anchor, s / self.cfg.image_size)
         gl = extract_glimpses(x, anchor, fixed, s, padding_mode="border")
         f = self.cnn(gl.reshape(n * m, *gl.shape[2:])).flatten(1)
-        xy = self.xy_head(f).reshape(n, m, 4)
-        sc = self.scale_xy_head(f).reshape(n, m, 4)
-        y = self.obj_on_head(f).reshape(n, m, -1)
+        xy = self.xy_head(f).float().reshape(n, m, 4)
+        sc = self.scale_xy_head(f).float().reshape(n, m, 4)
+        y = self.obj_on_head(f).float().reshape(n, m, -1)
         return dict(glimpses=gl, offset_mu=torch.tanh(xy[..., :2]), offset_logvar=xy[..., 2:],
                     scale_raw_mu=sc[..., :2], scale_logvar=sc[..., 2:], transp_logit=y)
 
@@ -111,7 +114,7 @@ class AppearanceEncoder(nn.Module):
         n, k = pos.shape[:2]
         gl = extract_glimpses(x, pos, torch.sigmoid(scale_logit), self.cfg.glimpse_size, "border")
         f = self.cnn(gl.reshape(n * k, *gl.shape[2:])).flatten(1)
-        return gl, self.to_mu(f).reshape(n, k, -1)
+        return gl, self.to_mu(f).float().reshape(n, k, -1)
 
 
 class BackgroundEncoder(nn.Module):
@@ -128,7 +131,7 @@ class BackgroundEncoder(nn.Module):
         self.to_mu = mlp2(flat, cfg.mlp_hidden_dim, cfg.bg_feat_dim)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return self.to_mu(self.bg_cnn_enc(x * mask).flatten(1))
+        return self.to_mu(self.bg_cnn_enc(x * mask).flatten(1)).float()
 
 
 @torch.no_grad()
