@@ -33,6 +33,7 @@ _REGISTRY: dict[str, tuple[str, dict]] = {
     "pusher": ("lpwm.data.generators.pusher", {}),
     "ogbench-scene": ("lpwm.data.generators.ogbench_gen", {"task": "scene"}),
     "ogbench-cube": ("lpwm.data.generators.ogbench_gen", {"task": "cube"}),
+    "phyre": ("lpwm.data.generators.phyre_real", {}),
 }
 
 
