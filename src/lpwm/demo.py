@@ -8,8 +8,9 @@
    over the predicted frames) beside the copy-last-frame baseline;
 4. DIR/run/viz/decomposition.png, DIR/run/videos/rollout.{gif,mp4} and DIR/run/report.html.
 
-With the default training time the whole demo takes about DEMO_MINUTES + 1 minutes on a 2-core
-machine. `--quick` swaps in a micro model and a handful of steps (a smoke test, seconds).
+With the default 12 training minutes the whole demo takes about 13 minutes on a 2-core machine
+(the steps the time allows depend on the machine; `--steps` caps them). `--quick` swaps in a
+micro model and a handful of steps (a smoke test, seconds).
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from lpwm.config import LpwmConfig, get_preset
 
 GENERATOR = "balls-stochastic"
 COND, PRED = 4, 8  # evaluation: 4 conditioning frames (T = 4 allows up to 5), 8 predicted
-DEMO_MINUTES = 10.0
+DEMO_MINUTES = 12.0
 
 
 @dataclass
@@ -75,7 +76,7 @@ def demo_config(plan: DemoPlan, data: Path) -> LpwmConfig:
     cfg.data.path = str(data)
     cfg.train.steps = plan.steps
     cfg.train.max_minutes = plan.minutes
-    cfg.train.ckpt_every = 100
+    cfg.train.ckpt_every = 250  # and at the stop
     cfg.train.log_every = 5 if plan.quick else 10
     cfg.train.eval_every = 0
     cfg.train.seed = plan.seed
