@@ -5,7 +5,11 @@ Shapes: N images (frames folded into the batch), M proposals (one per patch), K 
 given to a glimpse encoder, S glimpse side in pixels.
 
 Under bf16 autocast (fast mode) the CNNs and linear layers run in bf16 and every encoder returns
-float32 (`.float()` is a no-op in float32), so the posterior statistics stay in float32.
+float32 (`.float()` is a no-op in float32), so the posterior statistics stay in float32. The
+keypoint proposals and the attribute encoder stay in float32 even then: their outputs make the
+discrete choices (the top-L filter on V(z), the z_t > 0.2 gates of the background mask and of
+the token projections), and bf16 rounding would flip them, so fast mode follows the same
+particles as float32.
 """
 from __future__ import annotations
 
@@ -17,7 +21,8 @@ from torch import nn
 from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNEncoder
 from lpwm.nn.layers import mlp2
-from lpwm.particles.spatial import extract_glimpses, extract_patches, local_to_global, spatial_softmax
+from lpwm.particles.spatial import (conv_layout, extract_glimpses, extract_patches, local_to_global,
+                                   spatial_softmax)
 
 
 def _cnn_out_side(side: int, ch_mult: tuple[int, ...]) -> int:
@@ -48,7 +53,9 @@ class KeypointProposals(nn.Module):
     def forward(self, x: torch.Tensor):
         n = x.shape[0]
         p = self.cfg.patch_size
-        heat = self.enc(extract_patches(x, p)).float()  # [N*M_all, 1, h, w]
+        fast = torch.is_autocast_enabled(x.device.type)
+        with torch.autocast(x.device.type, enabled=False):  # float32: feeds V(z) (module doc)
+            heat = self.enc(conv_layout(extract_patches(x, p), always=fast))  # [N*M_all, 1, h, w]
         heat = heat.reshape(n, -1, *heat.shape[-2:])
         kp_local, var = spatial_softmax(heat)
         kp = local_to_global(kp_local, self.cfg.image_size, p)
@@ -89,10 +96,12 @@ class AttributeEncoder(nn.Module):
         s = self.cfg.glimpse_size
         fixed = torch.full_like(anchor, s / self.cfg.image_size)
         gl = extract_glimpses(x, anchor, fixed, s, padding_mode="border")
-        f = self.cnn(gl.reshape(n * m, *gl.shape[2:])).flatten(1)
-        xy = self.xy_head(f).float().reshape(n, m, 4)
-        sc = self.scale_xy_head(f).float().reshape(n, m, 4)
-        y = self.obj_on_head(f).float().reshape(n, m, -1)
+        fast = torch.is_autocast_enabled(x.device.type)
+        with torch.autocast(x.device.type, enabled=False):  # float32: feeds V(z) and z_t
+            f = self.cnn(conv_layout(gl.reshape(n * m, *gl.shape[2:]), always=fast)).flatten(1)
+            xy = self.xy_head(f).reshape(n, m, 4)
+            sc = self.scale_xy_head(f).reshape(n, m, 4)
+            y = self.obj_on_head(f).reshape(n, m, -1)
         return dict(glimpses=gl, offset_mu=torch.tanh(xy[..., :2]), offset_logvar=xy[..., 2:],
                     scale_raw_mu=sc[..., :2], scale_logvar=sc[..., 2:], transp_logit=y)
 
@@ -113,7 +122,7 @@ class AppearanceEncoder(nn.Module):
     def forward(self, x: torch.Tensor, pos: torch.Tensor, scale_logit: torch.Tensor):
         n, k = pos.shape[:2]
         gl = extract_glimpses(x, pos, torch.sigmoid(scale_logit), self.cfg.glimpse_size, "border")
-        f = self.cnn(gl.reshape(n * k, *gl.shape[2:])).flatten(1)
+        f = self.cnn(conv_layout(gl.reshape(n * k, *gl.shape[2:]))).flatten(1)
         return gl, self.to_mu(f).float().reshape(n, k, -1)
 
 
@@ -131,7 +140,7 @@ class BackgroundEncoder(nn.Module):
         self.to_mu = mlp2(flat, cfg.mlp_hidden_dim, cfg.bg_feat_dim)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return self.to_mu(self.bg_cnn_enc(x * mask).flatten(1)).float()
+        return self.to_mu(self.bg_cnn_enc(conv_layout(x * mask)).flatten(1)).float()
 
 
 @torch.no_grad()
