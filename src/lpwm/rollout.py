@@ -25,6 +25,8 @@ from typing import Optional
 
 import torch
 
+from lpwm.nn.tokens import TextTokens, split_text
+
 from lpwm.nn.transformer import KVCache
 from lpwm.world_model import WorldModel, sample_gauss
 
@@ -223,7 +225,10 @@ def _gt_windows(model, gts, starts, actions, lang, goal_proj):
         if goal_proj is not None:
             gp = goal_proj[:, None].expand(-1, w, *goal_proj.shape[1:])
             gp = gp.reshape(bv // v, v, w, *goal_proj.shape[1:]).transpose(1, 2).reshape(-1, *goal_proj.shape[1:])
-        lg = None if lang is None else lang[:bv // v].repeat_interleave(w, 0)
+        emb, msk = split_text(lang)
+        lg = None if emb is None else emb[:bv // v].repeat_interleave(w, 0)
+        if lg is not None and msk is not None:
+            lg = TextTokens(lg, msk[:bv // v].repeat_interleave(w, 0))
         c = model.context(*(windows(gts[k]) for k in _KEYS),
                           actions=None if actions is None else windows(actions), lang=lg,
                           goal_proj=gp)
