@@ -419,8 +419,8 @@ def register_preset(name: str, factory: typing.Callable[[], LpwmConfig]) -> None
 
 
 def get_preset(name: str) -> LpwmConfig:
-    """A fresh copy of a named preset (see `PRESETS`; paper datasets are added by
-    `lpwm.reference.configs`, named after the reference's config files, e.g. `obj3d128`)."""
+    """A fresh copy of a named preset (see `PRESETS`; the DVAE baseline registers its own;
+    the paper's per-dataset configs convert with `lpwm.reference.convert.config_from_hparams`)."""
     _load_paper_presets()
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
@@ -428,7 +428,11 @@ def get_preset(name: str) -> LpwmConfig:
 
 
 def _load_paper_presets() -> None:
-    try:
-        from lpwm.reference import configs as _  # noqa: F401  (registers paper presets)
-    except ImportError:
-        pass
+    """Import the modules that register more presets (the DVAE baseline's)."""
+    import importlib
+    for mod in ("lpwm.baselines",):
+        try:
+            importlib.import_module(mod)
+        except ImportError as e:
+            if e.name != mod:
+                raise
