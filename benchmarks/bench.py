@@ -171,11 +171,13 @@ def measure(args) -> dict:
         cfg.train.compile = bool(args.compile)
     pcfg, T = cfg.model.particles, cfg.model.world.horizon
     model = build_model(cfg.model).to(device)
+    res_extra = {}
     if args.render != "default":
         model.decoder.render_mode = args.render
-        res_extra = dict(render=args.render)
-    else:
-        res_extra = {}
+        res_extra["render"] = args.render
+    if args.recompute:
+        from lpwm.particles.spatial import set_cnn_recompute
+        res_extra["recompute_cnns"] = set_cnn_recompute(model, True)
     n_params = sum(p.numel() for p in model.parameters())
     batch = args.batch or (cfg.data.batch_size if args.name in ("train-step", "encode-decode") else 1)
     use_cache = None if args.cache == "default" else args.cache == "on"
@@ -291,6 +293,8 @@ def _child_argv(args, name: str, batch: int | None) -> list[str]:
         argv += ["--batch", str(batch)]
     if args.compile:
         argv.append("--compile")
+    if args.recompute:
+        argv.append("--recompute")
     return argv
 
 
@@ -325,6 +329,8 @@ def parse_args(argv=None):
                    help="rollouts: model.rollout(use_cache=...) (default: the library's default)")
     p.add_argument("--render", choices=("default", "box", "canvas"), default="default",
                    help="decoder placement: per-particle boxes or the plain full canvas")
+    p.add_argument("--recompute", action="store_true",
+                   help="train-step: recompute the CNN activations in backward (less memory)")
     p.add_argument("--out", default="", help="also append the JSON lines to this file")
     p.add_argument("--in-process", action="store_true",
                    help="measure in this process instead of a fresh subprocess")

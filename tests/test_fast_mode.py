@@ -8,6 +8,8 @@ tolerance than float32 parity (docs/performance.md, "Fast mode"):
 - the total loss within 1e-2 relative, every loss term within 5e-2 relative (or 5e-2 absolute
   for terms near zero);
 - a training step runs and gives finite float32 gradients.
+
+Also the memory option (CNN activations recomputed in backward): bit-identical gradients.
 """
 import pytest
 import torch
@@ -99,3 +101,29 @@ def test_fast_training_step_has_finite_float32_grads():
     assert torch.isfinite(loss)
     for n, p in model.named_parameters():
         assert p.grad is None or (p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all()), n
+
+
+def test_cnn_recompute_gives_identical_gradients():
+    """The memory option (particles/spatial.py `set_cnn_recompute`): CNN activations recomputed
+    in backward give bit-identical losses and gradients."""
+    from lpwm.config import get_preset
+    from lpwm.particles.spatial import set_cnn_recompute
+    from lpwm.types import Batch
+    from lpwm.world_model import build_model
+    cfg = get_preset("tiny")
+    s, t = cfg.model.particles.image_size, cfg.model.world.horizon
+    torch.manual_seed(0)
+    model = build_model(cfg.model).train()
+    frames = torch.randint(0, 256, (2, t + 1, 1, s, s, 3), dtype=torch.uint8)
+    runs = []
+    for on in (False, True):
+        assert set_cnn_recompute(model, on) == 7
+        model.zero_grad()
+        torch.manual_seed(1)
+        loss, _ = model.compute_loss(Batch(frames=frames), cfg.loss)
+        loss.backward()
+        runs.append((loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters()
+                                     if p.grad is not None}))
+    assert torch.equal(runs[0][0], runs[1][0])
+    for name, g in runs[0][1].items():
+        assert torch.equal(g, runs[1][1][name]), name

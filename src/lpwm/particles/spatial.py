@@ -6,11 +6,16 @@ align_corners=False, like the reference's `affine_grid`/`grid_sample` spatial tr
 
 `conv_layout` gives a CNN its input in the channels_last memory format where that is faster
 (oneDNN convolutions run 25-40% faster on it), or leaves it as it is: same values and shape.
+`run_cnn` runs the particle CNNs, optionally recomputing their activations in backward
+(`set_cnn_recompute`), which trades one more forward of the CNNs for most of the memory a
+training step keeps.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 
 def spatial_softmax(heatmap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -63,6 +68,28 @@ def conv_layout(x: torch.Tensor, always: bool = False) -> torch.Tensor:
     if always or torch.is_autocast_enabled(x.device.type):
         return channels_last(x)
     return x
+
+
+def run_cnn(cnn: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """cnn(x). When `set_cnn_recompute` switched the CNN on and autograd is recording, its
+    inner activations are not kept for backward but recomputed there (torch.utils.checkpoint:
+    the same kernels on the same inputs, so the same values and gradients)."""
+    if getattr(cnn, "recompute", False) and torch.is_grad_enabled():
+        return checkpoint(cnn, x, use_reentrant=False)
+    return cnn(x)
+
+
+def set_cnn_recompute(model: nn.Module, on: bool = True) -> int:
+    """Switch activation recomputation on (or off) for every CNN stack (`CNNEncoder`,
+    `CNNDecoder`) in `model`; returns how many were set. A training step then keeps about
+    1 GB less at bench-small (batch 4) for about 15% more time (docs/performance.md)."""
+    from lpwm.nn.cnn import CNNDecoder, CNNEncoder
+    n = 0
+    for m in model.modules():
+        if isinstance(m, (CNNEncoder, CNNDecoder)):
+            m.recompute = bool(on)
+            n += 1
+    return n
 
 
 def extract_patches(x: torch.Tensor, patch_size: int) -> torch.Tensor:

@@ -1,0 +1,115 @@
+"""Does fast mode (bf16 autocast, TrainConfig.bf16) train to the same loss as float32?
+
+    .venv/bin/python benchmarks/fast_vs_fp32.py [--preset tiny] [--steps 100] [--data DIR]
+
+Generates balls data (``lpwm data make balls --out DIR --episodes 20 --frames 20``) unless
+--data names a dataset, then trains the preset twice from the same initial weights on the same
+batches (same seeds), once in float32 and once in fast mode, and prints one JSON line: the mean
+training loss over the last 10 steps of each, the float32 evaluation loss of each final model on
+the same validation windows (deterministic posterior), and seconds per step.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def make_balls(out: Path, episodes: int, frames: int, size: int) -> None:
+    """The issue's data: `lpwm data make balls` into `out` (an error names the command)."""
+    cmd = [sys.executable, "-m", "lpwm.cli", "data", "make", "balls", "--out", str(out),
+           "--episodes", str(episodes), "--frames", str(frames), "--size", str(size)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"fast_vs_fp32: {' '.join(cmd)} failed:\n{proc.stderr.strip()}")
+
+
+def batches(ds, batch: int, steps: int, seed: int):
+    """`steps` training batches drawn with a fixed generator (the same for both runs)."""
+    from lpwm.data.dataset import collate
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        idx = torch.randint(len(ds), (batch,), generator=g).tolist()
+        yield collate([ds[i] for i in idx])
+
+
+def train(model, cfg, data, fast: bool, seed: int) -> tuple[list[float], float]:
+    """Adam on `data` (list of Batch); returns (losses per step, seconds per step)."""
+    torch.manual_seed(seed)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, betas=cfg.train.adam_betas,
+                           eps=cfg.train.adam_eps)
+    model.train()
+    losses = []
+    t0 = time.perf_counter()
+    for b in data:
+        opt.zero_grad(set_to_none=True)
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if fast else contextlib.nullcontext()
+        with ctx:
+            loss, _ = model.compute_loss(b, cfg.loss)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses, (time.perf_counter() - t0) / max(len(data), 1)
+
+
+@torch.no_grad()
+def evaluate(model, cfg, data) -> float:
+    """Mean float32 loss with the deterministic posterior (eval mode) on `data`."""
+    model.eval()
+    vals = [float(model.compute_loss(b, cfg.loss, deterministic=True)[0]) for b in data]
+    return statistics.fmean(vals)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--batch", type=int, default=0, help="default: the preset's data.batch_size")
+    p.add_argument("--data", default="", help="an existing dataset folder (default: generate balls)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+
+    from lpwm.config import get_preset
+    from lpwm.data.dataset import WindowDataset
+    from lpwm.world_model import build_model
+
+    torch.set_num_threads(args.threads)
+    cfg = get_preset(args.preset)
+    window = cfg.model.world.horizon + 1
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(args.data) if args.data else Path(tmp) / "balls"
+        if not args.data:
+            make_balls(root, 20, 20, cfg.model.particles.image_size)
+        train_ds = WindowDataset(root, "train", window)
+        val_ds = WindowDataset(root, "val", window)
+        batch = args.batch or cfg.data.batch_size
+        train_data = list(batches(train_ds, batch, args.steps, args.seed))
+        val_data = list(batches(val_ds, batch, 4, args.seed + 1))
+    torch.manual_seed(args.seed)
+    init = build_model(cfg.model)
+    res = dict(preset=args.preset, steps=args.steps, batch=batch, threads=args.threads)
+    for name, fast in (("fp32", False), ("fast", True)):
+        model = copy.deepcopy(init)
+        losses, per_step = train(model, cfg, train_data, fast, args.seed)
+        res[name] = dict(first_loss=round(losses[0], 4),
+                         last10_loss=round(statistics.fmean(losses[-10:]), 4),
+                         eval_loss_fp32=round(evaluate(model, cfg, val_data), 4),
+                         s_per_step=round(per_step, 3))
+    a, b = res["fp32"]["eval_loss_fp32"], res["fast"]["eval_loss_fp32"]
+    res["eval_loss_rel_diff"] = round(abs(a - b) / max(abs(a), 1e-9), 4)
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
