@@ -58,3 +58,21 @@ def test_demo_help(capsys):
     with pytest.raises(SystemExit) as e:
         lpwm_main(["demo", "--help"])
     assert e.value.code == 0 and "--minutes" in capsys.readouterr().out
+
+
+def test_busy_machine_trains_with_fewer_threads(monkeypatch):
+    from lpwm.demo import choose_threads
+
+    before = torch.get_num_threads()
+    monkeypatch.setattr("os.cpu_count", lambda: 4)
+    try:
+        torch.set_num_threads(4)
+        monkeypatch.setattr("os.getloadavg", lambda: (2.6, 0.0, 0.0))
+        said = []
+        assert choose_threads(said.append) == 1 and torch.get_num_threads() == 1
+        assert "busy" in said[0]
+        torch.set_num_threads(4)
+        monkeypatch.setattr("os.getloadavg", lambda: (0.2, 0.0, 0.0))
+        assert choose_threads(said.append) == 4 and len(said) == 1  # idle: unchanged, silent
+    finally:
+        torch.set_num_threads(before)

@@ -83,6 +83,31 @@ def demo_config(plan: DemoPlan, data: Path) -> LpwmConfig:
     return cfg.validate()
 
 
+def choose_threads(log: Callable[[str], None]) -> int:
+    """CPU threads for training: torch's default, fewer when other processes keep cores busy.
+
+    On an oversubscribed machine torch's threads wait for one another: a training step of the
+    tiny preset took 60 s with 2 threads and 3.5 s with 1 under a load of 11 on 2 cores. So the
+    demo leaves busy cores alone: threads = cores - round(1-minute load average), at least 1.
+    """
+    import os
+
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # not on this platform
+        return threads
+    cores = os.cpu_count() or threads
+    free = max(1, min(threads, cores - int(round(load))))
+    if free < threads:
+        log(f"      the machine is busy (load {load:.1f} on {cores} cores): training with {free} "
+            f"thread(s) instead of {threads}")
+        torch.set_num_threads(free)
+    return free
+
+
 def _make_data(plan: DemoPlan, data: Path, image_size: int, log: Callable[[str], None]) -> None:
     """Generate the dataset (frames of image_size pixels) unless `data` already holds this
     very one."""
@@ -108,6 +133,8 @@ def _make_data(plan: DemoPlan, data: Path, image_size: int, log: Callable[[str],
 def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
              log: Callable[[str], None] = print) -> DemoResult:
     """Run the whole demo into folder `out` (see the module docstring)."""
+    import torch
+
     from lpwm.eval.generate import rollout_video, write_video
     from lpwm.eval.loading import load_checkpoint_model
     from lpwm.eval.protocol import (EvalSettings, clip_batches, evaluate, format_table,
@@ -131,6 +158,8 @@ def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
     t = time.monotonic()
     log(f"[2/5] training {'a micro model' if plan.quick else 'the ' + plan.preset + ' preset'} for at most "
         f"{plan.minutes:g} min / {plan.steps} steps in {run}")
+    if cfg.train.device in ("auto", "cpu") and not torch.cuda.is_available():
+        choose_threads(log)
     trainer = Trainer(cfg, run, overwrite=True, progress=progress, tensorboard=False)
     result = trainer.fit()
     seconds["train"] = time.monotonic() - t

@@ -76,11 +76,10 @@ def rollout_panels(model, inp: ModelInputs, cond: int, horizon: int, *, have_gt:
     x = inp.x
     notes, panels = [], []
     real = x.shape[1] if have_gt else 0
+    shown_gt = min(real, n_total) if have_gt else cond  # frames of the first panel; grey after
     gt = torch.full((n_total, *x.shape[2:]), 0.5)
-    gt[:min(real, n_total)] = x[0, :n_total].cpu()
-    if not have_gt:
-        gt[:cond] = x[0, :cond].cpu()
-    enc = model.encode(x[:, :min(max(real, cond), n_total)], deterministic=True)
+    gt[:shown_gt] = x[0, :shown_gt].cpu()
+    enc = model.encode(x[:, :shown_gt], deterministic=True)
     shown = enc.render_idx.shape[1]
     gt_pos = torch.zeros(n_total, enc.render_idx.shape[2], 2)
     gt_idx = torch.full((n_total, enc.render_idx.shape[2]), -1, dtype=torch.long)

@@ -71,7 +71,7 @@ class EvalSettings:
                              f"{self.cond} + {self.pred} = {self.cond + self.pred}")
 
 
-# ------------------------------------------------------------------------------- test clips
+# ------------------------------------------------------------------------------- model inputs
 
 
 @dataclass
@@ -177,6 +177,9 @@ def model_inputs(model, batch, device: torch.device, actions=None, instruction=N
         else:
             out.goal = batch.goal_images().flatten(0, 1)
     return out
+
+
+# ------------------------------------------------------------------------------- test clips
 
 
 def check_data_fits(root, split: str, model_cfg) -> dict:
