@@ -8,7 +8,7 @@
    over the predicted frames) beside the copy-last-frame baseline;
 4. DIR/run/viz/decomposition.png, DIR/run/videos/rollout.{gif,mp4} and DIR/run/report.html.
 
-With the default 12 training minutes the whole demo takes about 13 minutes on a 2-core machine
+With the default 13 training minutes the whole demo takes about 13.5 minutes on a 2-core machine
 (the steps the time allows depend on the machine; `--steps` caps them). `--quick` swaps in a
 micro model and a handful of steps (a smoke test, seconds).
 """
@@ -25,7 +25,7 @@ from lpwm.config import LpwmConfig, get_preset
 
 GENERATOR = "balls-stochastic"
 COND, PRED = 4, 8  # evaluation: 4 conditioning frames (T = 4 allows up to 5), 8 predicted
-DEMO_MINUTES = 12.0
+DEMO_MINUTES = 13.0
 
 
 @dataclass
@@ -205,7 +205,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=wrap("The end-to-end demo: the balls-stochastic dataset, a preset (tiny) trained "
                          "for --minutes, the evaluation against the copy-last-frame baseline, the "
                          "decomposition picture, a rollout video and the HTML report "
-                         f"(DIR/run/report.html). About {DEMO_MINUTES + 1:g} minutes on a 2-core "
+                         f"(DIR/run/report.html). About {DEMO_MINUTES + 0.5:g} minutes on a 2-core "
                          "CPU with the defaults."),
         epilog="example:\n  lpwm demo --out runs/demo\n  lpwm demo --out /tmp/demo --quick",
         formatter_class=argparse.RawDescriptionHelpFormatter)
