@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -374,6 +375,10 @@ def test_generate_with_actions_and_goal(conditioned, tmp_path, capsys):
     rc = lpwm_main(["generate", str(run), "--data", str(data), "--cond", "2", "--horizon", "8",
                     "--actions", str(tmp_path / "short.npy"), "--out", str(out)])
     assert rc == 2 and "expected an array [>= 9, 2]" in capsys.readouterr().err
+    # this model reads precomputed text embeddings: an instruction cannot be embedded
+    rc = lpwm_main(["generate", str(run), "--data", str(data), "--cond", "2", "--horizon", "8",
+                    "--instruction", "push it", "--out", str(out)])
+    assert rc == 2 and re.search(r"text.encoder", capsys.readouterr().err)
     # an image alone lacks the conditioning this model needs
     Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(tmp_path / "start.png")
     rc = lpwm_main(["generate", str(run), "--image", str(tmp_path / "start.png"), "--cond", "1",
