@@ -11,6 +11,8 @@ from the particles' decoded masks; the per-pixel segmentation (argmax over the b
 and the L particle masks); the foreground (the composited glimpses, sum_l m_l rgb_l) and the
 decoded background. Boxes are drawn for the `topk` most opaque active particles after a
 non-maximum suppression at IoU `iou` (the reference plots with topk and iou_thresh = 0.2).
+Particles have the colour of their index among the M proposals in every row, so a particle that
+keeps its proposal keeps its colour from frame to frame.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ class Decomposition:
     scale: torch.Tensor  # [N, L, 2] logit; the glimpse half-side is sigmoid(scale)
     transp: torch.Tensor  # [N, L]
     depth: torch.Tensor  # [N, L]
+    ids: torch.Tensor  # [N, L] long: each rendered particle's index among the M proposals
 
 
 @torch.no_grad()
@@ -65,11 +68,15 @@ def decompose(model, x: torch.Tensor) -> Decomposition:
     def flat(t):
         return t.flatten(0, 1).float().cpu()
 
+    # which of the M proposals each rendered particle is (colours follow it, not its V rank)
+    ids = idx if post.enc_idx is None else torch.gather(post.enc_idx, -1, idx)
+
     return Decomposition(
         images=flat(x), rec=flat(rend.rec), fg=flat(rend.fg), bg=flat(rend.bg),
         bg_mask=flat(rend.bg_mask), masks=flat(rend.alpha_masks), proposals=flat(post.kp),
         pos=sel(post.z_pos).float().cpu(), scale=sel(post.z_scale).float().cpu(),
-        transp=sel(post.z_transp)[..., 0].float().cpu(), depth=sel(post.z_depth)[..., 0].float().cpu())
+        transp=sel(post.z_transp)[..., 0].float().cpu(), depth=sel(post.z_depth)[..., 0].float().cpu(),
+        ids=ids.flatten(0, 1).cpu())
 
 
 # ------------------------------------------------------------------------------- boxes
@@ -157,8 +164,8 @@ def decomposition_rows(dec: Decomposition, factor: Optional[int] = None, topk: i
     (default: to about 128 pixels)."""
     n, _, h, w = dec.images.shape
     f = factor or display_factor(max(h, w))
-    L = dec.pos.shape[1]
-    colors = palette(L)
+    M = dec.proposals.shape[1]
+    table = palette(M)
     ring = np.array([[0, 230, 255]], np.uint8)
     names = ["input", "proposals", "particles", "reconstruction", "boxes (scales)",
              "boxes (masks)", "segmentation", "foreground", "background"]
@@ -168,6 +175,7 @@ def decomposition_rows(dec: Decomposition, factor: Optional[int] = None, topk: i
     for i in range(n):
         img = upscale(to_uint8(dec.images[i]), f)
         t = dec.transp[i]
+        colors = table[dec.ids[i].numpy() % M]  # [L, 3], the colour of each rendered particle
         rows["input"].append(img)
         rows["proposals"].append(draw_points(img, dec.proposals[i].numpy(), ring, radius=1.5 * f ** 0.5,
                                              filled=[False] * dec.proposals.shape[1]))
