@@ -211,7 +211,7 @@ def measure(args) -> dict:
                 loss = loss_fn(b)
             loss.backward()
             opt.step()
-            last["loss"] = loss
+            last["loss"] = loss.detach()
         fn = step
     elif args.name == "encode-decode":
         model.eval()
@@ -246,14 +246,19 @@ def measure(args) -> dict:
             rows.append(dict(horizon=h, median_s=t["median_s"], min_s=t["min_s"],
                              max_s=t["max_s"], cpu_median_s=t["cpu_median_s"],
                              per_frame_s=t["median_s"] / h, times_s=t["times_s"]))
-        # marginal cost per frame between consecutive horizons; linear when it stays constant
-        marg = [(b["median_s"] - a["median_s"]) / (b["horizon"] - a["horizon"])
-                for a, b in zip(rows, rows[1:])]
-        ratio = max(marg) / max(min(marg), 1e-9) if marg else 1.0
-        res.update(horizons=rows, marginal_per_frame_s=marg, marginal_ratio=round(ratio, 3),
-                   linear=bool(ratio < 1.5),
+        # marginal cost per frame between consecutive horizons: linear when it stays constant
+        # (judged on CPU time on a CPU, which a shared machine's load disturbs less than wall)
+        def marginal(key):
+            return [(b[key] - a[key]) / (b["horizon"] - a["horizon"]) for a, b in zip(rows, rows[1:])]
+
+        def ratio(m):
+            return max(m) / max(min(m), 1e-9) if m else 1.0
+        marg, marg_cpu = marginal("median_s"), marginal("cpu_median_s")
+        judged = marg_cpu if device.type == "cpu" else marg
+        res.update(horizons=rows, marginal_per_frame_s=marg, marginal_cpu_per_frame_s=marg_cpu,
+                   marginal_ratio=round(ratio(judged), 3), linear=bool(ratio(judged) < 1.5),
                    median_s=rows[-1]["median_s"], min_s=rows[-1]["min_s"],
-                   max_s=rows[-1]["max_s"])
+                   max_s=rows[-1]["max_s"], cpu_median_s=rows[-1]["cpu_median_s"])
         res["peak_rss_mb"] = round(_peak_rss_mb(), 1)
         if device.type == "cuda":
             res["peak_cuda_mb"] = round(torch.cuda.max_memory_allocated(device) / 2 ** 20, 1)

@@ -3,10 +3,12 @@
     .venv/bin/python benchmarks/fast_vs_fp32.py [--preset tiny] [--steps 100] [--data DIR]
 
 Generates balls data (``lpwm data make balls --out DIR --episodes 20 --frames 20``) unless
---data names a dataset, then trains the preset twice from the same initial weights on the same
-batches (same seeds), once in float32 and once in fast mode, and prints one JSON line: the mean
-training loss over the last 10 steps of each, the float32 evaluation loss of each final model on
-the same validation windows (deterministic posterior), and seconds per step.
+--data names a dataset, then trains the preset from the same initial weights on the same batches,
+in float32 and in fast mode with the same noise seed, and once more in float32 with another
+noise seed ("fp32_seed2": how far two float32 runs drift apart anyway, the yardstick for the
+fast-vs-float32 difference). Prints one JSON line: per run the mean training loss over the last
+10 steps, the float32 evaluation loss of the final model on the same validation windows
+(deterministic posterior) and seconds per step; and the relative differences.
 """
 from __future__ import annotations
 
@@ -58,6 +60,9 @@ def train(model, cfg, data, fast: bool, seed: int) -> tuple[list[float], float]:
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
+        if len(losses) % 50 == 0:
+            print(f"{'fast' if fast else 'fp32'} step {len(losses)}: loss {losses[-1]:.3f}",
+                  file=sys.stderr, flush=True)
     return losses, (time.perf_counter() - t0) / max(len(data), 1)
 
 
@@ -94,19 +99,24 @@ def main(argv=None) -> int:
         val_ds = WindowDataset(root, "val", window)
         batch = args.batch or cfg.data.batch_size
         train_data = list(batches(train_ds, batch, args.steps, args.seed))
-        val_data = list(batches(val_ds, batch, 4, args.seed + 1))
+        val_data = list(batches(val_ds, batch, 8, args.seed + 1))
     torch.manual_seed(args.seed)
     init = build_model(cfg.model)
     res = dict(preset=args.preset, steps=args.steps, batch=batch, threads=args.threads)
-    for name, fast in (("fp32", False), ("fast", True)):
+    for name, fast, seed in (("fp32", False, args.seed), ("fast", True, args.seed),
+                             ("fp32_seed2", False, args.seed + 1)):
         model = copy.deepcopy(init)
-        losses, per_step = train(model, cfg, train_data, fast, args.seed)
+        losses, per_step = train(model, cfg, train_data, fast, seed)
         res[name] = dict(first_loss=round(losses[0], 4),
                          last10_loss=round(statistics.fmean(losses[-10:]), 4),
                          eval_loss_fp32=round(evaluate(model, cfg, val_data), 4),
                          s_per_step=round(per_step, 3))
-    a, b = res["fp32"]["eval_loss_fp32"], res["fast"]["eval_loss_fp32"]
-    res["eval_loss_rel_diff"] = round(abs(a - b) / max(abs(a), 1e-9), 4)
+    def rel(x, y, key):
+        a, b = res[x][key], res[y][key]
+        return round(abs(a - b) / max(abs(a), 1e-9), 4)
+    for key in ("eval_loss_fp32", "last10_loss"):
+        res[f"{key}_rel_diff_fast_vs_fp32"] = rel("fp32", "fast", key)
+        res[f"{key}_rel_diff_fp32_vs_fp32_seed2"] = rel("fp32", "fp32_seed2", key)
     print(json.dumps(res))
     return 0
 

@@ -40,9 +40,12 @@ def _fast_forward(case):
     return model, x, out
 
 
+@pytest.mark.parametrize("bf16_cnns", [True, False])
 @pytest.mark.parametrize("name", ["dlp", "lpwm"])
-def test_fast_forward_matches_reference(name):
+def test_fast_forward_matches_reference(name, bf16_cnns, monkeypatch):
+    import lpwm.particles.spatial as spatial
     from lpwm.reference.check import _forward_map
+    monkeypatch.setattr(spatial, "CPU_BF16_CNNS", bf16_cnns)
     case = _case(name)
     _, x, out = _fast_forward(case)
     checked = 0

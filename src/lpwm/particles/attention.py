@@ -21,7 +21,7 @@ from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNEncoder
 from lpwm.nn.layers import RMSNorm, mlp2
 from lpwm.nn.tokens import ParticleTokenProjection
-from lpwm.particles.spatial import conv_layout, run_cnn
+from lpwm.particles.spatial import run_cnn
 
 class SelfAttention(nn.Module):
     """Multi-head self-attention without biases (reference names query/key/value/proj)."""
@@ -152,7 +152,7 @@ class ParticleAttentionEncoder(nn.Module):
         k = pos.shape[1]
         pt = self.basic_particle_proj(pos, scale, feat, transp=transp, origin=origin, score=score)
         bt = self.basic_particle_proj.project_bg(bg_mu)
-        ctx = self.to_latent(run_cnn(self.ctx_cnn_enc, conv_layout(x))).flatten(1)
+        ctx = self.to_latent(run_cnn(self.ctx_cnn_enc, x)).flatten(1)
         tokens = torch.cat([pt + self.particle_embeddings[0], (bt + self.bg_embeddings[0, 0])[:, None],
                             (ctx + self.ctx_embeddings[0, 0])[:, None]], 1)
         if self.n_views > 1:

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNDecoder
 from lpwm.nn.layers import mlp2
-from lpwm.particles.spatial import conv_layout, run_cnn
+from lpwm.particles.spatial import channels_last, run_cnn
 
 
 class GlimpseDecoder(nn.Module):
@@ -46,7 +46,7 @@ class GlimpseDecoder(nn.Module):
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         h = self.from_latent_lin(z).reshape(-1, self.z_ch, self.res, self.res)
-        out = run_cnn(self.cnn, conv_layout(h, always=True)).float()  # float32 also under bf16 autocast
+        out = _decoder_cnn(self.cnn, h)
         alpha = torch.sigmoid(out[:, :1])
         rgb = torch.tanh(out[:, 1:]) if self.normalize_rgb else torch.sigmoid(out[:, 1:])
         return torch.cat([alpha, rgb], 1)
@@ -77,8 +77,14 @@ class BackgroundDecoder(nn.Module):
         self.normalize_rgb = cfg.normalize_rgb
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        out = run_cnn(self.cnn, conv_layout(self.latent_to_feat_map(z), always=True)).float()
+        out = _decoder_cnn(self.cnn, self.latent_to_feat_map(z))
         return torch.tanh(out) if self.normalize_rgb else torch.sigmoid(out)
+
+
+def _decoder_cnn(cnn: nn.Module, h: torch.Tensor) -> torch.Tensor:
+    """A decoder CNN on channels_last (float32 too: its rounding stays after the states, where
+    the golden rollouts are not sensitive to it), float32 output."""
+    return run_cnn(cnn, channels_last(h))
 
 
 def _pixel_centres(size: int, like: torch.Tensor) -> torch.Tensor:

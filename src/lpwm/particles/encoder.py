@@ -21,8 +21,8 @@ from torch import nn
 from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNEncoder
 from lpwm.nn.layers import mlp2
-from lpwm.particles.spatial import (conv_layout, extract_glimpses, extract_patches, local_to_global,
-                                   run_cnn, spatial_softmax)
+from lpwm.particles.spatial import (extract_glimpses, extract_patches, local_to_global, run_cnn,
+                                   spatial_softmax)
 
 
 def _cnn_out_side(side: int, ch_mult: tuple[int, ...]) -> int:
@@ -53,9 +53,7 @@ class KeypointProposals(nn.Module):
     def forward(self, x: torch.Tensor):
         n = x.shape[0]
         p = self.cfg.patch_size
-        fast = torch.is_autocast_enabled(x.device.type)
-        with torch.autocast(x.device.type, enabled=False):  # float32: feeds V(z) (module doc)
-            heat = run_cnn(self.enc, conv_layout(extract_patches(x, p), always=fast))  # [N*M_all, 1, h, w]
+        heat = run_cnn(self.enc, extract_patches(x, p), float32=True)  # [N*M_all, 1, h, w], feeds V
         heat = heat.reshape(n, -1, *heat.shape[-2:])
         kp_local, var = spatial_softmax(heat)
         kp = local_to_global(kp_local, self.cfg.image_size, p)
@@ -96,9 +94,8 @@ class AttributeEncoder(nn.Module):
         s = self.cfg.glimpse_size
         fixed = torch.full_like(anchor, s / self.cfg.image_size)
         gl = extract_glimpses(x, anchor, fixed, s, padding_mode="border")
-        fast = torch.is_autocast_enabled(x.device.type)
-        with torch.autocast(x.device.type, enabled=False):  # float32: feeds V(z) and z_t
-            f = run_cnn(self.cnn, conv_layout(gl.reshape(n * m, *gl.shape[2:]), always=fast)).flatten(1)
+        f = run_cnn(self.cnn, gl.reshape(n * m, *gl.shape[2:]), float32=True).flatten(1)
+        with torch.autocast(x.device.type, enabled=False):  # float32: the heads feed V(z), z_t
             xy = self.xy_head(f).reshape(n, m, 4)
             sc = self.scale_xy_head(f).reshape(n, m, 4)
             y = self.obj_on_head(f).reshape(n, m, -1)
@@ -122,7 +119,7 @@ class AppearanceEncoder(nn.Module):
     def forward(self, x: torch.Tensor, pos: torch.Tensor, scale_logit: torch.Tensor):
         n, k = pos.shape[:2]
         gl = extract_glimpses(x, pos, torch.sigmoid(scale_logit), self.cfg.glimpse_size, "border")
-        f = run_cnn(self.cnn, conv_layout(gl.reshape(n * k, *gl.shape[2:]))).flatten(1)
+        f = run_cnn(self.cnn, gl.reshape(n * k, *gl.shape[2:])).flatten(1)
         return gl, self.to_mu(f).float().reshape(n, k, -1)
 
 
@@ -140,7 +137,7 @@ class BackgroundEncoder(nn.Module):
         self.to_mu = mlp2(flat, cfg.mlp_hidden_dim, cfg.bg_feat_dim)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return self.to_mu(run_cnn(self.bg_cnn_enc, conv_layout(x * mask)).flatten(1)).float()
+        return self.to_mu(run_cnn(self.bg_cnn_enc, x * mask).flatten(1)).float()
 
 
 @torch.no_grad()

@@ -4,11 +4,11 @@ Coordinates are (y, x) in [-1, 1] (row first), as in the reference; `grid_sample
 so every grid is flipped at the last moment. All samplers are bilinear with
 align_corners=False, like the reference's `affine_grid`/`grid_sample` spatial transformer.
 
-`conv_layout` gives a CNN its input in the channels_last memory format where that is faster
-(oneDNN convolutions run 25-40% faster on it), or leaves it as it is: same values and shape.
-`run_cnn` runs the particle CNNs, optionally recomputing their activations in backward
-(`set_cnn_recompute`), which trades one more forward of the CNNs for most of the memory a
-training step keeps.
+`run_cnn` runs the particle CNNs: on channels_last where that is allowed (oneDNN convolutions
+run 25-40% faster on it; in float32 the encoders keep NCHW, whose rounding the golden checks
+were recorded with), in bf16 or float32 under autocast, and optionally recomputing their
+activations in backward (`set_cnn_recompute`), which trades one more forward of the CNNs for
+about a gigabyte of a training step's memory.
 """
 from __future__ import annotations
 
@@ -61,19 +61,34 @@ def channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
-def conv_layout(x: torch.Tensor, always: bool = False) -> torch.Tensor:
-    """The memory format a CNN input gets: channels_last under autocast (fast mode) or with
-    `always`, else x unchanged, so that float32 runs the convolution kernels that the reference
-    checks were recorded with (their rounding feeds the position-sensitive golden rollouts)."""
-    if always or torch.is_autocast_enabled(x.device.type):
-        return channels_last(x)
-    return x
+# Under CPU bf16 autocast the particle CNNs run in bf16 (1.25x faster per step than keeping them
+# in float32 with 1 thread on the benchmark machine). False keeps them in float32 on
+# channels_last: on an oversubscribed machine oneDNN's multi-threaded bf16 backward kernels
+# sometimes ran many times slower than float32 (docs/performance.md, "Fast mode").
+CPU_BF16_CNNS = True
 
 
-def run_cnn(cnn: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """cnn(x). When `set_cnn_recompute` switched the CNN on and autograd is recording, its
-    inner activations are not kept for backward but recomputed there (torch.utils.checkpoint:
-    the same kernels on the same inputs, so the same values and gradients)."""
+def run_cnn(cnn: nn.Module, x: torch.Tensor, float32: bool = False) -> torch.Tensor:
+    """cnn(x) [N, C, H, W] for the particle CNNs, always returning float32.
+
+    Outside autocast it is plain `cnn(x)` on x's own layout (float32 keeps the kernels the
+    reference checks were recorded with); the decoders pass channels_last inputs.
+    Under autocast (fast mode) the input goes channels_last, and the CNN runs in bf16 except
+    with `float32` (CNNs whose outputs make discrete choices) or on CPU while
+    `CPU_BF16_CNNS` is False. When `set_cnn_recompute` switched the CNN on and autograd is
+    recording, its inner activations are not kept for backward but recomputed there
+    (torch.utils.checkpoint: the same kernels on the same inputs, the same values).
+    """
+    dev = x.device.type
+    if torch.is_autocast_enabled(dev):
+        x = channels_last(x)
+        if float32 or (dev == "cpu" and not CPU_BF16_CNNS):
+            with torch.autocast(dev, enabled=False):
+                return _run(cnn, x.float()).float()
+    return _run(cnn, x).float()
+
+
+def _run(cnn: nn.Module, x: torch.Tensor) -> torch.Tensor:
     if getattr(cnn, "recompute", False) and torch.is_grad_enabled():
         return checkpoint(cnn, x, use_reentrant=False)
     return cnn(x)
