@@ -13,8 +13,8 @@ from lpwm.data.generators.common import check_options, episode_rngs, split_count
 
 
 def test_registry_names_and_lazy_imports():
-    assert generators.names() == ["balls", "balls-stochastic", "physics2d", "obj3d", "pusher",
-                                  "ogbench-scene", "ogbench-cube", "phyre"]
+    assert generators.names() == ["balls", "balls-stochastic", "balls-action", "physics2d", "obj3d",
+                                  "pusher", "ogbench-scene", "ogbench-cube", "phyre"]
     assert generators.module_name("ogbench-cube") == "lpwm.data.generators.ogbench_gen"
     with pytest.raises(ValueError, match="unknown generator"):
         generators.module_name("nope")
@@ -70,6 +70,61 @@ def test_options_are_checked():
         balls.make_episode(np.random.default_rng(0), 4, 32, n_balls=8, radius_min=0.3, radius_max=0.3)
 
 
+def test_balls_action_stores_actions_and_goal():
+    eps = balls.tiny_episodes(3, 30, 32, seed=2, controlled=True)
+    again = balls.tiny_episodes(3, 30, 32, seed=2, controlled=True)
+    for ep, ep2 in zip(eps, again):  # deterministic given the seed
+        assert np.array_equal(ep.frames, ep2.frames) and np.array_equal(ep.actions, ep2.actions)
+        assert ep.actions.shape == (30, 2) and ep.actions.dtype == np.float32
+        assert np.abs(ep.actions).max() <= 1.0 and np.abs(ep.actions).max() > 0.1
+        assert ep.goal.shape == (1, 32, 32, 3) and np.array_equal(ep.goal, ep.frames[-1])
+        assert ep.meta["generator"] == "balls-action" and ep.meta["agent"] == 0
+        ep.checked()
+    acts = np.concatenate([ep.actions for ep in eps])
+    changes = (np.abs(np.diff(acts, axis=0)).sum(-1) > 0).mean()
+    assert 0.1 < changes < 0.45  # piecewise constant, resampled with probability 0.25
+    assert balls.tiny_episodes(1, 8, 32, seed=2)[0].actions is None  # plain balls: none
+
+
+def test_balls_action_agent_follows_its_action():
+    size, speed = 64, 0.05
+    ep = balls.make_episode(np.random.default_rng(3), 400, size, controlled=True, n_balls=3,
+                            agent_speed=speed, action_change_prob=0.3)
+    st = ep.states  # [T, N, 5]: y, x (in [-1, 1]), vy, vx, radius
+    pos, r = st[..., :2], st[0, :, 4]
+    step = pos[1:, 0] - pos[:-1, 0]
+    margin = 1.5 * speed * 2  # more than a frame of the fastest motion, in [-1, 1] units
+    free_wall = ((np.abs(pos[:-1, 0]) < 1 - r[0] - margin) & (np.abs(pos[1:, 0]) < 1 - r[0] - margin)).all(-1)
+    gap = np.linalg.norm(pos[:, 1:] - pos[:, :1], axis=-1) - r[1:] - r[0]  # [T, N-1]
+    free_hit = (gap[:-1] > margin).all(-1) & (gap[1:] > margin).all(-1)
+    free = free_wall & free_hit
+    assert free.sum() > 40
+    np.testing.assert_allclose(step[free], ep.actions[:-1][free] * speed * 2, atol=1e-5)
+    # at a wall the agent stops rather than bounces: it never leaves the image
+    assert (np.abs(pos[:, 0]) <= 1 - r[0] + 1e-5).all()
+    # the other balls get no kicks: their speed changes only when they meet the agent
+    sp = np.linalg.norm(st[:, 1:, 2:4], axis=-1)
+    o = check_options({"n_balls": 2, "controlled": True}, balls.DEFAULTS, "balls")
+    ep2 = balls.make_episode(np.random.default_rng(4), 300, size, **o)
+    sp2, g2 = np.linalg.norm(ep2.states[:, 1, 2:4], axis=-1), (
+        np.linalg.norm(ep2.states[:, 1, :2] - ep2.states[:, 0, :2], axis=-1) - ep2.states[0, :2, 4].sum())
+    near = (g2[:-1] < 0.3) | (g2[1:] < 0.3)
+    assert np.allclose(np.diff(sp2)[~near], 0, atol=1e-5) and (~near).sum() > 100
+    assert sp.min() > 0
+
+
+def test_balls_action_options_are_checked(tmp_path):
+    with pytest.raises(ValueError, match="controlled=True needs stochastic=False"):
+        balls.make_episode(np.random.default_rng(0), 4, 32, controlled=True, stochastic=True)
+    with pytest.raises(ValueError, match="agent_speed"):
+        balls.make_episode(np.random.default_rng(0), 4, 32, controlled=True, agent_speed=0.0)
+    with pytest.raises(ValueError, match="action_change_prob"):
+        balls.generate(tmp_path / "x", 2, 4, 32, controlled=True, action_change_prob=1.5, progress=False)
+    assert not (tmp_path / "x").exists()  # refused before anything was written
+    with pytest.raises(ValueError, match="controlled=True needs stochastic=False"):
+        generators.generate("balls-action", tmp_path / "y", 2, 4, stochastic=True, progress=False)
+
+
 def test_split_counts_and_rngs():
     assert split_counts(10, (0.8, 0.1, 0.1)) == {"train": 8, "val": 1, "test": 1}
     assert split_counts(2, (0.8, 0.1, 0.1)) == {"train": 2}
@@ -96,3 +151,10 @@ def test_cli_make_and_info(tmp_path, capsys):
     assert "test/ep_000000.npz: unreadable" in capsys.readouterr().out
     assert main(["data", "make", "balls", "--out", str(out), "--episodes", "2", "--frames", "4", "--overwrite"]) == 0
     assert validate_dataset(out).ok
+    act = tmp_path / "balls-action"
+    assert main(["data", "make", "balls-action", "--out", str(act), "--episodes", "4", "--frames", "6",
+                 "--size", "32", "--opt", "action_change_prob=0.5"]) == 0
+    idx = read_index(act)
+    assert idx["meta"]["generator"] == "balls-action" and idx["meta"]["options"]["controlled"] is True
+    assert idx["splits"]["train"]["action_dim"] == 2
+    assert {"actions", "goal"} <= set(idx["splits"]["train"]["conditioning"])

@@ -13,6 +13,7 @@ caller override presets.
 |------------------|-------------------------------------|--------------------|
 | balls            | lpwm.data.generators.balls          |                    |
 | balls-stochastic | lpwm.data.generators.balls          | stochastic=True    |
+| balls-action     | lpwm.data.generators.balls          | controlled=True    |
 | physics2d        | lpwm.data.generators.physics2d      |                    |
 | obj3d            | lpwm.data.generators.obj3d          |                    |
 | pusher           | lpwm.data.generators.pusher         |                    |
@@ -28,6 +29,7 @@ from typing import Callable
 _REGISTRY: dict[str, tuple[str, dict]] = {
     "balls": ("lpwm.data.generators.balls", {}),
     "balls-stochastic": ("lpwm.data.generators.balls", {"stochastic": True}),
+    "balls-action": ("lpwm.data.generators.balls", {"controlled": True}),
     "physics2d": ("lpwm.data.generators.physics2d", {}),
     "obj3d": ("lpwm.data.generators.obj3d", {}),
     "pusher": ("lpwm.data.generators.pusher", {}),

@@ -1,4 +1,5 @@
-"""Bouncing balls and shapes in numpy: the sanity datasets ("balls", "balls-stochastic").
+"""Bouncing balls and shapes in numpy: the sanity datasets ("balls", "balls-stochastic",
+"balls-action").
 
 Objects move at constant velocity, bounce off the walls and, in mode "interaction", collide
 elastically (masses proportional to area, tested as discs). In mode "occlusion" they pass through
@@ -6,6 +7,17 @@ each other and the later-drawn object covers the earlier one (draw order = depth
 back). The stochastic variant adds random kicks: each object, each frame, with probability
 `kick_prob`, gets a Gaussian velocity change of std `kick_std` (in image sizes per frame); speeds
 are capped at `max_speed`.
+
+The controlled variant (``controlled=True``, the "balls-action" preset) makes object 0 an agent
+driven by a 2-d action a_t in [-1, 1]^2 (``actions`` float32 [T, 2]; a_t acts on the transition
+t -> t+1): its velocity during that transition is ``a_t * agent_speed`` (image sizes per frame,
+(y, x) order), it stops at the walls instead of bouncing, and it is infinitely heavy, so the
+other objects bounce off it while it keeps its commanded velocity (in mode "occlusion" all pass
+through each other). The actions are piecewise
+constant: a_0 is uniform in [-1, 1]^2 and each later action is, with probability
+`action_change_prob`, a fresh uniform draw, else a copy of the previous one. The other objects
+get no kicks (``stochastic`` must stay False), so the actions are the only randomness after the
+first frame. ``goal`` holds the last frame (uint8 [1, S, S, 3]).
 
 Rendering is anti-aliased (exact box-filter coverage for squares, a 1-pixel ramp on the distance
 for discs and diamonds) and touches only the pixels inside each object's box; all frames of one
@@ -38,12 +50,41 @@ DEFAULTS = {
     "max_speed": 0.08,
     "background": 0.0,     # grey level in [0, 1]
     "substeps": 2,         # physics steps per frame
+    "controlled": False,   # object 0 follows actions (the balls-action preset; module docstring)
+    "agent_speed": 0.06,   # controlled: agent velocity = action * agent_speed (image sizes/frame)
+    "action_change_prob": 0.25,  # controlled: chance per frame of a new uniform action
 }
 SHAPES = ("circle", "square", "diamond")
 PALETTE = np.array([[230, 60, 60], [60, 200, 80], [70, 110, 240], [240, 200, 50],
                     [200, 80, 220], [60, 210, 220], [250, 140, 40], [235, 235, 235]], np.float32) / 255.0
 STATE_FIELDS = ["y", "x", "vy", "vx", "radius"]
 _CHUNK = 256  # frames rendered at once (bounds memory for long episodes)
+_AGENT_MASS = 1e12  # the controlled object's mass: others bounce off it, it keeps its course
+
+
+def sample_actions(rng: np.random.Generator, frames: int, change_prob: float) -> np.ndarray:
+    """Piecewise-constant actions float32 [frames, 2] in [-1, 1]: a_0 uniform, then each frame
+    a new uniform action with probability `change_prob`, else the previous one."""
+    acts = rng.uniform(-1.0, 1.0, (frames, 2))
+    keep = rng.random(frames) >= change_prob
+    keep[0] = False
+    for t in np.nonzero(keep)[0]:
+        acts[t] = acts[t - 1]
+    return acts.astype(np.float32)
+
+
+def _check_controlled(o: dict) -> None:
+    """ValueError naming the option when the controlled-agent options do not fit together."""
+    if not o["controlled"]:
+        return
+    if o["stochastic"]:
+        raise ValueError("balls: option controlled=True needs stochastic=False (the actions must "
+                         "be the only randomness; balls-action is not combined with kicks)")
+    if not o["agent_speed"] > 0:
+        raise ValueError(f"balls: option agent_speed={o['agent_speed']!r} must be > 0")
+    if not 0.0 <= o["action_change_prob"] <= 1.0:
+        raise ValueError(f"balls: option action_change_prob={o['action_change_prob']!r} must be "
+                         "in [0, 1]")
 
 
 def _place(rng: np.random.Generator, size: int, radii: np.ndarray, separate: bool) -> np.ndarray:
@@ -81,8 +122,14 @@ def _collide(pos: np.ndarray, vel: np.ndarray, radii: np.ndarray, mass: np.ndarr
             vel[j] += 2 * mi / (mi + mj) * rel * n
 
 
-def simulate(rng: np.random.Generator, frames: int, size: int, o: dict):
-    """Trajectories in pixels: pos [T, N, 2] (y, x), vel [T, N, 2] (per frame), radii [N]."""
+def simulate(rng: np.random.Generator, frames: int, size: int, o: dict,
+             actions: Optional[np.ndarray] = None):
+    """Trajectories in pixels: pos [T, N, 2] (y, x), vel [T, N, 2] (per frame), radii [N].
+
+    With ``actions`` [T, 2] in [-1, 1] (controlled mode), object 0's velocity during the
+    transition t -> t+1 is ``actions[t] * agent_speed * size`` (and is what vel[t] records); it
+    is clipped at the walls and does not yield in collisions.
+    """
     n = int(o["n_balls"])
     if n < 1:
         raise ValueError(f"balls: n_balls must be >= 1, got {n}")
@@ -91,6 +138,11 @@ def simulate(rng: np.random.Generator, frames: int, size: int, o: dict):
     interact = o["mode"] == "interaction"
     radii = rng.uniform(o["radius_min"], o["radius_max"], n) * size
     mass = radii ** 2
+    if actions is not None:
+        if actions.shape != (frames, 2):
+            raise ValueError(f"balls: actions must be [{frames}, 2], got {list(actions.shape)}")
+        mass[0] = _AGENT_MASS
+        agent_vel = actions.astype(np.float64) * (o["agent_speed"] * size)
     pos = _place(rng, size, radii, separate=interact)
     angle = rng.uniform(0, 2 * np.pi, n)
     speed = rng.uniform(0.5, 1.0, n) * o["speed"] * size
@@ -101,6 +153,8 @@ def simulate(rng: np.random.Generator, frames: int, size: int, o: dict):
     upper = np.triu(np.ones((n, n), bool), 1)
     P, Vs = np.zeros((frames, n, 2)), np.zeros((frames, n, 2))
     for t in range(frames):
+        if actions is not None:
+            vel[0] = agent_vel[t]
         P[t], Vs[t] = pos, vel
         if o["stochastic"]:
             kick = rng.random(n) < o["kick_prob"]
@@ -109,9 +163,12 @@ def simulate(rng: np.random.Generator, frames: int, size: int, o: dict):
             vel = np.where(sp > vmax, vel * vmax / np.maximum(sp, 1e-9), vel)
         for _ in range(sub):
             pos += vel / sub
+            agent = pos[0].copy()
             below, above = pos < lo, pos > hi
             pos = np.where(below, 2 * lo - pos, np.where(above, 2 * hi - pos, pos))
             vel = np.where(below, np.abs(vel), np.where(above, -np.abs(vel), vel))
+            if actions is not None:  # the agent stops at a wall and keeps its command
+                pos[0], vel[0] = np.clip(agent, lo[0], hi[0]), agent_vel[t]
             if interact and n > 1:
                 _collide(pos, vel, radii, mass, upper, rng)
             pos = np.clip(pos, lo, hi)
@@ -172,9 +229,17 @@ def _shapes(o: dict, n: int, rng: np.random.Generator) -> list:
     return [s] * n
 
 
+def _name(o: dict) -> str:
+    """The registry name of the variant chosen by options `o`."""
+    return "balls-action" if o["controlled"] else "balls-stochastic" if o["stochastic"] else "balls"
+
+
 def make_episode(rng: np.random.Generator, frames: int, image_size: int = 64, **options) -> Episode:
-    """One episode: frames uint8 [frames, 1, S, S, 3], states float32 [frames, N, 5]."""
+    """One episode: frames uint8 [frames, 1, S, S, 3], states float32 [frames, N, 5]; with
+    ``controlled=True`` also actions float32 [frames, 2] in [-1, 1] and goal uint8 [1, S, S, 3]
+    (the last frame)."""
     o = check_options(options, DEFAULTS, "balls")
+    _check_controlled(o)
     if o["mode"] not in ("interaction", "occlusion"):
         raise ValueError(f"balls: option mode={o['mode']!r}: use 'interaction' or 'occlusion'")
     if frames < 1 or image_size < 8:
@@ -183,15 +248,19 @@ def make_episode(rng: np.random.Generator, frames: int, image_size: int = 64, **
     pick = rng.permutation(len(PALETTE))[:n] if n <= len(PALETTE) else rng.integers(0, len(PALETTE), n)
     colors = PALETTE[pick]
     shapes = _shapes(o, n, rng)
-    pos, vel, radii = simulate(rng, frames, image_size, o)
+    actions = sample_actions(rng, frames, float(o["action_change_prob"])) if o["controlled"] else None
+    pos, vel, radii = simulate(rng, frames, image_size, o, actions)
     imgs = render(pos, radii, colors, shapes, image_size, float(o["background"]))
     scale = 2.0 / image_size
     states = np.concatenate([pos * scale - 1.0, vel * scale,
                              np.broadcast_to(radii[None, :, None] * scale, (frames, n, 1))], -1)
-    meta = {"generator": "balls-stochastic" if o["stochastic"] else "balls", "options": o,
-            "state_fields": STATE_FIELDS, "colors": colors.round(4).tolist(), "shapes": shapes,
-            "image_size": image_size}
-    return Episode(frames=imgs[:, None], states=states.astype(np.float32), meta=meta)
+    meta = {"generator": _name(o), "options": o, "state_fields": STATE_FIELDS,
+            "colors": colors.round(4).tolist(), "shapes": shapes, "image_size": image_size}
+    if actions is None:
+        return Episode(frames=imgs[:, None], states=states.astype(np.float32), meta=meta)
+    meta["agent"] = 0
+    return Episode(frames=imgs[:, None], actions=actions, goal=imgs[-1][None].copy(),
+                   states=states.astype(np.float32), meta=meta)
 
 
 def generate(out_dir, episodes: int, frames: int, image_size: int = 64, seed: int = 0,
@@ -199,7 +268,8 @@ def generate(out_dir, episodes: int, frames: int, image_size: int = 64, seed: in
     """Write a balls dataset to out_dir (train/val/test by split_fracs); returns a report with
     splits, frames, seconds and frames_per_s. Options: see DEFAULTS."""
     o = check_options(options, DEFAULTS, "balls")  # fail before anything is written
-    name = "balls-stochastic" if o["stochastic"] else "balls"
+    _check_controlled(o)
+    name = _name(o)
     meta = {"generator": name, "seed": seed, "image_size": image_size, "frames": frames, "options": o}
     return write_generated(out_dir, lambda i, rng: make_episode(rng, frames, image_size, **o), episodes,
                            seed, split_fracs, overwrite, desc=name, meta=meta, progress=progress)
