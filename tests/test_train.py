@@ -333,3 +333,34 @@ def test_cli_train_then_resume_on_a_real_dataset(tmp_path, capsys, monkeypatch):
     # data that does not fit the model config is refused before anything is written
     rc, text = _cli(argv[:-2 * len(sets)] + ["--out", str(tmp_path / "r2")], capsys)
     assert rc == 2 and "16x16" in text and not (tmp_path / "r2").exists()
+
+
+# --------------------------------------------------------------------------- train.init_from
+
+
+def test_init_from_starts_from_given_weights_and_rejects_misfits(tmp_path):
+    from safetensors.torch import save_file
+
+    first = _uninterrupted(tmp_path, steps=2)
+    trained = {k: v.clone() for k, v in first.model.state_dict().items()}
+    torch.manual_seed(123)
+    fresh = StandInModel()  # other random weights: init_from must replace them
+    assert any(not torch.equal(fresh.state_dict()[k], trained[k]) for k in trained)
+    cfg = standin_config(steps=1, init_from=str(tmp_path / "reference"))
+    # the weights right after construction, before any step
+    trainer = make_trainer(tmp_path / "b", cfg, model=fresh)
+    _assert_same_state(trainer.model.state_dict(), trained)
+
+    file = tmp_path / "w.safetensors"  # a bare weights file works the same
+    save_file({k: v.contiguous() for k, v in trained.items()}, str(file))
+    torch.manual_seed(7)
+    trainer = make_trainer(tmp_path / "c", standin_config(init_from=str(file)), model=StandInModel())
+    _assert_same_state(trainer.model.state_dict(), trained)
+
+    bad = dict(trained)
+    bad.pop(next(iter(bad)))
+    save_file({k: v.contiguous() for k, v in bad.items()}, str(tmp_path / "bad.safetensors"))
+    with pytest.raises(ck.CheckpointError, match="train.init_from=.*1 missing"):
+        make_trainer(tmp_path / "d", standin_config(init_from=str(tmp_path / "bad.safetensors")))
+    with pytest.raises(ck.CheckpointError, match="no such"):
+        make_trainer(tmp_path / "e", standin_config(init_from=str(tmp_path / "nowhere.safetensors")))

@@ -203,6 +203,9 @@ class TrainConfig:
     bf16: bool = False
     compile: bool = False
     max_minutes: float = 0.0  # 0 = no time limit
+    # initial weights (fine-tuning): a run folder, a checkpoint folder or a .safetensors file of
+    # this model's state dict; "" = random initialisation. Not used when a run is resumed.
+    init_from: str = ""
 
     def validate(self, prefix: str) -> None:
         _positive(self, prefix, ["steps", "grad_accum", "log_every", "ckpt_every"])

@@ -374,6 +374,22 @@ def find_checkpoint(path: str | Path, which: str = "last") -> Path:
     raise CheckpointError(f"{path}: neither a run folder nor a checkpoint folder")
 
 
+def load_weights(path: str | Path, which: str = "last") -> dict[str, torch.Tensor]:
+    """A model state dict (CPU tensors) from a run folder (slot `which`), a checkpoint folder
+    or a `.safetensors` file; read without executing code."""
+    path = Path(path)
+    if path.suffix == ".safetensors":
+        if not path.is_file():
+            raise CheckpointError(f"{path}: no such weights file")
+        try:
+            return load_file(str(path), device="cpu")
+        except Exception as e:  # safetensors raises its own error types
+            raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from e
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such run folder, checkpoint folder or .safetensors file")
+    return read_checkpoint(find_checkpoint(path, which), load_optimizer=False).model_state
+
+
 def load_model(path: str | Path, which: str = "last", device: str | torch.device = "cpu"):
     """Build the model a checkpoint was trained with and load its weights (eval mode).
 

@@ -40,7 +40,7 @@ from torch.utils.data.distributed import DistributedSampler
 from lpwm.config import LossConfig, LpwmConfig
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (CheckpointError, CheckpointManager, capture_rng,
-                                   restore_rng)
+                                   load_weights, restore_rng)
 from lpwm.train.monitor import RunMonitor, image_grid
 from lpwm.train.rundir import RunDirError, check_run_dir, write_run_dir
 from lpwm.train.stream import BatchStream
@@ -154,6 +154,8 @@ class Trainer:
         if not callable(getattr(self.model, "compute_loss", None)):
             raise TypeError(f"{type(self.model).__name__} has no compute_loss(batch, loss_cfg, "
                             "warmup) method")
+        if tc.init_from and not resume:
+            self._init_weights(tc.init_from, notes)
         self.optimizer = torch.optim.Adam(
             [p for p in self.model.parameters() if p.requires_grad], lr=tc.lr,
             betas=tuple(tc.adam_betas), eps=tc.adam_eps, weight_decay=tc.weight_decay)
@@ -247,6 +249,24 @@ class Trainer:
                              f"images, the model expects {p.n_views} of {p.image_size}x"
                              f"{p.image_size}: set model.particles.image_size / n_views (or "
                              "choose a preset made for this data)")
+
+    def _init_weights(self, source: str, notes: list[str]) -> None:
+        """Start from the weights in `source` (train.init_from); every key and shape must match."""
+        state = load_weights(source)
+        own = self.model.state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        wrong = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+        if missing or unexpected or wrong:
+            def few(keys):
+                return ", ".join(keys[:5]) + (f" (+{len(keys) - 5} more)" if len(keys) > 5 else "")
+            parts = [f"{len(missing)} missing: {few(missing)}" if missing else "",
+                     f"{len(unexpected)} unexpected: {few(unexpected)}" if unexpected else "",
+                     f"{len(wrong)} of another shape: {few(wrong)}" if wrong else ""]
+            raise CheckpointError(f"train.init_from={source}: the weights do not fit the model "
+                                  f"built from this config ({'; '.join(p for p in parts if p)})")
+        self.model.load_state_dict(state)
+        notes.append(f"initial weights from {source}")
 
     def _load_last(self, notes: list[str]) -> dict | None:
         """Load weights, optimizer, step and data position; return this process's RNG state."""
