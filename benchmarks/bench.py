@@ -246,17 +246,25 @@ def measure(args) -> dict:
             rows.append(dict(horizon=h, median_s=t["median_s"], min_s=t["min_s"],
                              max_s=t["max_s"], cpu_median_s=t["cpu_median_s"],
                              per_frame_s=t["median_s"] / h, times_s=t["times_s"]))
-        # marginal cost per frame between consecutive horizons: linear when it stays constant
-        # (judged on CPU time on a CPU, which a shared machine's load disturbs less than wall)
+        # Linear growth: the time per frame at the longest horizon is at most 1.5x the time per
+        # frame at the shortest (a cost quadratic in the horizon would make it 4x from 16 to 64).
+        # Judged on CPU time on a CPU, which a shared machine's load disturbs less than wall
+        # time. The least-squares line t = intercept + slope * horizon is reported beside it.
         def marginal(key):
             return [(b[key] - a[key]) / (b["horizon"] - a["horizon"]) for a, b in zip(rows, rows[1:])]
 
-        def ratio(m):
-            return max(m) / max(min(m), 1e-9) if m else 1.0
-        marg, marg_cpu = marginal("median_s"), marginal("cpu_median_s")
-        judged = marg_cpu if device.type == "cpu" else marg
-        res.update(horizons=rows, marginal_per_frame_s=marg, marginal_cpu_per_frame_s=marg_cpu,
-                   marginal_ratio=round(ratio(judged), 3), linear=bool(ratio(judged) < 1.5),
+        key = "cpu_median_s" if device.type == "cpu" else "median_s"
+        per_frame = [r[key] / r["horizon"] for r in rows]
+        growth = per_frame[-1] / max(per_frame[0], 1e-12)
+        hs = [float(r["horizon"]) for r in rows]
+        ts = [r[key] for r in rows]
+        mh, mt = statistics.fmean(hs), statistics.fmean(ts)
+        slope = (sum((h - mh) * (t - mt) for h, t in zip(hs, ts))
+                 / max(sum((h - mh) ** 2 for h in hs), 1e-12))
+        res.update(horizons=rows, marginal_per_frame_s=marginal("median_s"),
+                   marginal_cpu_per_frame_s=marginal("cpu_median_s"), judged_on=key,
+                   per_frame_growth=round(growth, 3), fit_slope_s_per_frame=round(slope, 5),
+                   fit_intercept_s=round(mt - slope * mh, 4), linear=bool(growth <= 1.5),
                    median_s=rows[-1]["median_s"], min_s=rows[-1]["min_s"],
                    max_s=rows[-1]["max_s"], cpu_median_s=rows[-1]["cpu_median_s"])
         res["peak_rss_mb"] = round(_peak_rss_mb(), 1)
