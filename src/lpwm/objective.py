@@ -49,6 +49,20 @@ def _frame_weights(valid: Optional[torch.Tensor], n_frames: int, batch: int, dev
     return v / v.sum(1, keepdim=True).clamp_min(1.0), 1.0
 
 
+def reconstruction_error(x: torch.Tensor, rec: torch.Tensor, cfg: LossConfig,
+                         perceptual: Optional[Callable] = None) -> torch.Tensor:
+    """Per-frame reconstruction error [B, F] of x, rec [B, F, C, H, W]: the summed squared
+    error, plus 0.1 * C*H*W * the perceptual distance with ``cfg.recon == 'vgg'``."""
+    b, f = x.shape[:2]
+    sse = ((x - rec) ** 2).reshape(b, f, -1).sum(-1)
+    if cfg.recon == "vgg":
+        if perceptual is None:
+            raise ValueError("loss.recon='vgg' needs a perceptual distance (loss.vgg_weights)")
+        c, h, w = x.shape[-3:]
+        sse = sse + 0.1 * c * h * w * perceptual(x.flatten(0, 1), rec.flatten(0, 1)).reshape(b, f)
+    return sse
+
+
 def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bool = False,
          valid: Optional[torch.Tensor] = None,
          perceptual: Optional[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = None
@@ -78,12 +92,7 @@ def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bo
         return (per_frame(t[:, :n_s]) * fw[:, :n_s]).sum(1).mean() if use_mask else per_frame(t[:, :n_s]).sum(1).mean()
 
     # reconstruction
-    sse = ((x - rec) ** 2).reshape(b, f, -1).sum(-1)  # [B, F]
-    if cfg.recon == "vgg":
-        if perceptual is None:
-            raise ValueError("loss.recon='vgg' needs a perceptual distance (loss.vgg_weights)")
-        c, h, w = x.shape[-3:]
-        sse = sse + 0.1 * c * h * w * perceptual(x.flatten(0, 1), rec.flatten(0, 1)).reshape(b, f)
+    sse = reconstruction_error(x, rec, cfg, perceptual)  # [B, F]
     frame_w = torch.ones_like(sse)
     frame_w[:, n_s:] = cfg.beta_dyn_rec
     loss_rec = ((sse * frame_w * fw).sum(1) if use_mask else (sse * frame_w).sum(1)).mean()

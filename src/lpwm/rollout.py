@@ -57,18 +57,16 @@ class Rollout:
     goal_proj: Optional[torch.Tensor] = None
 
 
-@torch.no_grad()
-def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actions, lang, goal,
-            use_cache: bool = True) -> Rollout:
-    """Reference `sample_from_x` semantics (reference-spec 3 and fixtures README 4.6), with each
-    ground-truth frame encoded once instead of once per step.
+def rollout_lengths(T: int, clip: torch.Tensor, cond: int, horizon: int, mode: str,
+                    actions: Optional[torch.Tensor]):
+    """Check a rollout request and size it: (need, n_total, actions).
 
-    clip [B, F, C, H, W] (views folded into B, view inner); actions [B, >=cond+horizon, A]
-    (padded with its last action when shorter); lang [B, K, E]; goal [B, C, H, W].
-    use_cache: KV-cached steps and batched ground-truth context (module docstring); False runs
-    the plain per-step recomputation.
+    need: the clip frames the rollout reads (cond, or cond + horizon with latent actions from
+    the ground truth, mode "latent_action"); n_total = cond + horizon; actions [B, >=n_total, A]
+    padded with its last action when shorter (None stays None). ValueError names the argument.
     """
-    T = model.cfg.world.horizon
+    if mode not in ("policy", "latent_action"):
+        raise ValueError(f"mode={mode!r}: expected 'policy' or 'latent_action'")
     if not 1 <= cond <= T + 1:
         raise ValueError(f"cond={cond} must be in [1, T+1={T + 1}]")
     if horizon < 0:
@@ -80,6 +78,22 @@ def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actio
     n_total = cond + horizon
     if actions is not None and actions.shape[1] < n_total:
         actions = torch.cat([actions, actions[:, -1:].expand(-1, n_total - actions.shape[1], -1)], 1)
+    return need, n_total, actions
+
+
+@torch.no_grad()
+def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actions, lang, goal,
+            use_cache: bool = True) -> Rollout:
+    """Reference `sample_from_x` semantics (reference-spec 3 and fixtures README 4.6), with each
+    ground-truth frame encoded once instead of once per step.
+
+    clip [B, F, C, H, W] (views folded into B, view inner); actions [B, >=cond+horizon, A]
+    (padded with its last action when shorter); lang [B, K, E]; goal [B, C, H, W].
+    use_cache: KV-cached steps and batched ground-truth context (module docstring); False runs
+    the plain per-step recomputation.
+    """
+    need, n_total, actions = rollout_lengths(model.cfg.world.horizon, clip, cond, horizon, mode,
+                                             actions)
     goal_proj = model.goal_projection(goal) if goal is not None else None
     gt = model.encode(clip[:, :need], deterministic=True)
     run = _generate_cached if use_cache else _generate_plain

@@ -45,7 +45,8 @@ from lpwm.dynamics import LatentDynamicsBase
 from lpwm.nn.cnn import CNNDecoder, CNNEncoder
 from lpwm.nn.layers import mlp2, norm_mlp
 from lpwm.nn.transformer import KVCache
-from lpwm.objective import _frame_weights, kl_gauss
+from lpwm.objective import _frame_weights, kl_gauss, reconstruction_error
+from lpwm.rollout import rollout_lengths
 from lpwm.world_model import WorldModel
 
 
@@ -251,17 +252,7 @@ class DVAEWorldModel(nn.Module):
         from lpwm.conditioning.model import language_input
 
         T = self.cfg.world.horizon
-        if mode not in ("policy", "latent_action"):
-            raise ValueError(f"mode={mode!r}: expected 'policy' or 'latent_action'")
-        if not 1 <= cond <= T + 1:
-            raise ValueError(f"cond={cond} must be in [1, T+1={T + 1}]")
-        need = cond + horizon if mode == "latent_action" else cond
-        if clip.shape[1] < need:
-            raise ValueError(f"clip has {clip.shape[1]} frames; mode={mode!r} with cond={cond} and "
-                             f"horizon={horizon} needs {need}")
-        n_total = cond + horizon
-        if actions is not None and actions.shape[1] < n_total:
-            actions = torch.cat([actions, actions[:, -1:].expand(-1, n_total - actions.shape[1], -1)], 1)
+        need, n_total, actions = rollout_lengths(T, clip, cond, horizon, mode, actions)
         lang = language_input(self, lang, clip.shape[0] // self.cfg.particles.n_views, clip.device)
         goal_proj = self.goal_projection(goal) if goal is not None else None
         gt = self.encode(clip[:, :need], deterministic=True).mu
@@ -306,13 +297,7 @@ def dvae_elbo(out: DVAEOutput, x: torch.Tensor, cfg: LossConfig, warmup: bool = 
     def frames_sum(t: torch.Tensor, sl: slice) -> torch.Tensor:  # [B, F', ...] -> scalar / B
         return (t.reshape(b, t.shape[1], -1).sum(-1) * fw[:, sl]).sum() / b
 
-    rec = out.rec
-    sse = ((x - rec) ** 2).reshape(b, f, -1).sum(-1)
-    if cfg.recon == "vgg":
-        if perceptual is None:
-            raise ValueError("loss.recon='vgg' needs a perceptual distance (loss.vgg_weights)")
-        c, h, w = x.shape[-3:]
-        sse = sse + 0.1 * c * h * w * perceptual(x.flatten(0, 1), rec.flatten(0, 1)).reshape(b, f)
+    sse = reconstruction_error(x, out.rec, cfg, perceptual)
     frame_w = torch.ones_like(sse)
     frame_w[:, n_s:] = cfg.beta_dyn_rec
     loss_rec = frames_sum(sse * frame_w, slice(0, f))
@@ -331,7 +316,7 @@ def dvae_elbo(out: DVAEOutput, x: torch.Tensor, cfg: LossConfig, warmup: bool = 
                          + cfg.beta_dyn * (kl_dyn + kl_ctx))
     with torch.no_grad():
         logs = dict(loss=loss, loss_rec=loss_rec, kl=kl, kl_dyn=kl_dyn, loss_kl_context=kl_ctx,
-                    psnr=-10 * torch.log10(((rec - x) ** 2).mean()))
+                    psnr=-10 * torch.log10(((out.rec - x) ** 2).mean()))
     return loss, {k: v.detach() for k, v in logs.items()}
 
 
