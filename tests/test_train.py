@@ -17,8 +17,10 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
+from torch import nn
 
 import lpwm.train.checkpoint as ck
+from lpwm.config import ConfigError
 from lpwm.cli import main as lpwm_main
 from lpwm.train.trainer import NonFiniteLossError
 from train_standin import (KILL_STEP, StandInModel, TinyWindows, make_trainer, standin_config,
@@ -364,3 +366,43 @@ def test_init_from_starts_from_given_weights_and_rejects_misfits(tmp_path):
         make_trainer(tmp_path / "d", standin_config(init_from=str(tmp_path / "bad.safetensors")))
     with pytest.raises(ck.CheckpointError, match="no such"):
         make_trainer(tmp_path / "e", standin_config(init_from=str(tmp_path / "nowhere.safetensors")))
+
+
+# ------------------------------------------------------------------ train.transparency_warmup
+
+
+class _StandInWithTransparency(StandInModel):
+    """The stand-in with a particle-model-like transparency head whose output joins the loss."""
+
+    def __init__(self):
+        super().__init__()
+        self.encoder = nn.Module()
+        self.encoder.particle_attribute_enc = nn.Module()
+        self.encoder.particle_attribute_enc.obj_on_head = nn.Sequential(
+            nn.Linear(4, 4), nn.ReLU(), nn.Linear(4, 1, bias=False))
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        loss, logs = super().compute_loss(batch, loss_cfg, warmup)
+        head = self.encoder.particle_attribute_enc.obj_on_head
+        return loss + head(torch.ones(2, 4)).pow(2).mean() + 1.0, logs
+
+
+def test_transparency_warmup_holds_back_only_the_head_for_n_steps(tmp_path):
+    torch.manual_seed(0)
+    model = _StandInWithTransparency()
+    last = model.encoder.particle_attribute_enc.obj_on_head[2].weight
+    first = model.encoder.particle_attribute_enc.obj_on_head[0].weight
+    start_last, start_first, start_enc = last.detach().clone(), first.detach().clone(), model.enc.weight.detach().clone()
+    trainer = make_trainer(tmp_path / "a", standin_config(steps=3, transparency_warmup=3), model=model)
+    trainer.fit()
+    assert torch.equal(last.detach(), start_last)  # held back for all three steps
+    assert not torch.equal(first.detach(), start_first)  # the rest of the head trains
+    assert not torch.equal(model.enc.weight.detach(), start_enc)
+    assert last.requires_grad  # the option drops gradients, it does not freeze the parameter
+    resumed = make_trainer(tmp_path / "a", resume=True, model=model, steps=4)
+    resumed.fit()
+    assert not torch.equal(last.detach(), start_last)  # step 4: released
+    with pytest.raises(ConfigError, match="transparency_warmup must be >= 0"):
+        standin_config(transparency_warmup=-1)
+    with pytest.raises(ConfigError, match="needs a particle model"):
+        make_trainer(tmp_path / "b", standin_config(transparency_warmup=2))  # the plain stand-in

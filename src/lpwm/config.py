@@ -206,9 +206,15 @@ class TrainConfig:
     # initial weights (fine-tuning): a run folder, a checkpoint folder or a .safetensors file of
     # this model's state dict; "" = random initialisation. Not used when a run is resumed.
     init_from: str = ""
+    # optimizer steps at the start of a run in which the final layer of the encoder's
+    # transparency head (zero-initialised) gets no update, so that every particle stays
+    # half-transparent while the particles learn to render; 0 = off
+    transparency_warmup: int = 0
 
     def validate(self, prefix: str) -> None:
         _positive(self, prefix, ["steps", "grad_accum", "log_every", "ckpt_every"])
+        if self.transparency_warmup < 0:
+            raise ConfigError(f"{prefix}.transparency_warmup must be >= 0")
         if self.lr <= 0:
             raise ConfigError(f"{prefix}.lr must be > 0")
 

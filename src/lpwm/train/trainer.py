@@ -6,9 +6,11 @@
 
 Optimisation follows reference-spec 5.1: Adam with the config's lr, betas, eps and weight decay,
 no scheduler, no clipping. The first `train.warmup_steps` optimizer steps call the loss with
-`warmup=True` (reference-spec 2, "Warmup"). One optimizer step averages the gradients of
-`train.grad_accum` micro-batches of `data.batch_size` windows on every process; under DDP the
-gradients are all-reduced once per optimizer step.
+`warmup=True` (reference-spec 2, "Warmup"). During the first `train.transparency_warmup` steps
+the final layer of the encoder's transparency head gets no update (its gradient is dropped).
+One optimizer step averages the gradients of `train.grad_accum` micro-batches of
+`data.batch_size` windows on every process; under DDP the gradients are all-reduced once per
+optimizer step.
 
 The model contract (lpwm.world_model): `compute_loss(batch, loss_cfg, warmup=False)` returns a
 scalar loss tensor and a dict of float logs. An optional `sample_images(batch)` returning images
@@ -37,7 +39,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
-from lpwm.config import LossConfig, LpwmConfig
+from lpwm.config import ConfigError, LossConfig, LpwmConfig
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (CheckpointError, CheckpointManager, capture_rng,
                                    load_weights, restore_rng)
@@ -118,6 +120,21 @@ def _build_model(cfg: LpwmConfig) -> nn.Module:
     return build_model(cfg.model)
 
 
+def transparency_head(model: nn.Module) -> list[nn.Parameter]:
+    """The parameters of the final layer of the particle encoder's transparency head
+    (`encoder.particle_attribute_enc.obj_on_head[2]`), held back by `train.transparency_warmup`."""
+    try:
+        layer = model.encoder.particle_attribute_enc.obj_on_head[2]
+    except (AttributeError, IndexError, TypeError):
+        raise ConfigError(f"train.transparency_warmup > 0 needs a particle model "
+                          f"(encoder.particle_attribute_enc.obj_on_head[2]); "
+                          f"{type(model).__name__} has none") from None
+    params = [p for p in layer.parameters() if p.requires_grad]
+    if not params:
+        raise ConfigError("train.transparency_warmup > 0: the transparency head has no trainable parameters")
+    return params
+
+
 def _as_float(v: Any) -> float:
     return float(v.detach().float().item()) if isinstance(v, torch.Tensor) else float(v)
 
@@ -156,6 +173,7 @@ class Trainer:
                             "warmup) method")
         if tc.init_from and not resume:
             self._init_weights(tc.init_from, notes)
+        self._held_back = transparency_head(self.model) if tc.transparency_warmup > 0 else []
         self.optimizer = torch.optim.Adam(
             [p for p in self.model.parameters() if p.requires_grad], lr=tc.lr,
             betas=tuple(tc.adam_betas), eps=tc.adam_eps, weight_decay=tc.weight_decay)
@@ -366,6 +384,9 @@ class Trainer:
             losses.append(loss.detach().float())
             for k, v in logs.items():
                 logs_sum[k] = logs_sum.get(k, 0.0) + v
+        if self.step < self.cfg.train.transparency_warmup:
+            for p in self._held_back:  # Adam skips parameters without a gradient
+                p.grad = None
         self.optimizer.step()
         mean = losses[0] if accum == 1 else torch.stack(losses).mean()
         return mean, {k: v / accum for k, v in logs_sum.items()}
