@@ -289,3 +289,14 @@ def test_goal_and_observation_layouts():
     with pytest.raises(ValueError, match="no goal image"):
         goal_of({"goal": np.zeros(10)})  # a state-based OGBench goal
     assert episode_seed(0, 0, 0) != episode_seed(0, 0, 1) != episode_seed(1, 0, 0)
+
+
+def test_baseline_env_gets_the_policys_image_size_on_ogbench_too():
+    from lpwm.policy.cli import baseline_env_kwargs
+
+    desc = {"kind": "random", "image_size": 32, "n_views": 1}
+    # OGBench used to get no image size here, so a random row rendered at 64x64 while the policies
+    # it is compared with saw 32x32
+    assert baseline_env_kwargs({"decimate": 32}, desc) == {"decimate": 32, "image_size": 32, "views": 1}
+    assert baseline_env_kwargs({"image_size": 64}, desc)["image_size"] == 64  # --env-opt wins
+    assert baseline_env_kwargs({}, {"kind": "random"}) == {}

@@ -218,16 +218,25 @@ def build_policy(args):
     return ctrl, desc
 
 
+def baseline_env_kwargs(env_kwargs: dict, desc: dict) -> dict:
+    """Random/expert baselines given a POLICY: the environment renders at that policy's image
+    size and views (pusher and OGBench alike), so that every row of a table runs in the same
+    environment; --env-opt values win."""
+    out = dict(env_kwargs)
+    for key, kw in (("image_size", "image_size"), ("n_views", "views")):
+        if key in desc:
+            out.setdefault(kw, desc[key])
+    return out
+
+
 def run_eval(args) -> int:
     from lpwm.policy.evaluate import evaluate, format_report, write_report
 
     _setup(args)
     policy, desc = build_policy(args)
     env_kwargs = _env_kwargs(args.env_opt)
-    if isinstance(policy, str):  # random/expert: the environment as POLICY's policy sees it
-        for key, kw in (("image_size", "image_size"), ("n_views", "views")):
-            if key in desc and args.env in ("pusher", "lpwm/Pusher-v0", "Pusher-v0"):
-                env_kwargs.setdefault(kw, desc[key])
+    if isinstance(policy, str):
+        env_kwargs = baseline_env_kwargs(env_kwargs, desc)
     report = evaluate(policy, args.env, args.episodes, seeds=args.seeds, tasks=args.tasks,
                       max_steps=args.max_steps, env_kwargs=env_kwargs,
                       progress=not args.no_progress, describe=desc)
