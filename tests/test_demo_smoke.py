@@ -76,3 +76,27 @@ def test_busy_machine_trains_with_fewer_threads(monkeypatch):
         assert choose_threads(said.append) == 4 and len(said) == 1  # idle: unchanged, silent
     finally:
         torch.set_num_threads(before)
+
+
+def test_default_demo_fine_tunes_the_shipped_weights(tmp_path):
+    """The default plan starts from lpwm/assets/demo-tiny, which fits the tiny preset exactly
+    and is a trained model (its weights are not the random initialisation)."""
+    from safetensors.torch import load_file
+
+    from lpwm.config import get_preset
+    from lpwm.demo import FINETUNE_LR, demo_config, pretrained_weights
+    from lpwm.world_model import build_model
+
+    cfg = demo_config(DemoPlan(), tmp_path / "data")
+    assert cfg.train.init_from == str(pretrained_weights()) and cfg.train.lr == FINETUNE_LR
+    state = load_file(cfg.train.init_from)
+    torch.manual_seed(cfg.train.seed)
+    model = build_model(get_preset("tiny").model)
+    own = {k: v.clone() for k, v in model.state_dict().items()}  # the random initialisation
+    assert set(state) == set(own) and all(state[k].shape == own[k].shape for k in own)
+    model.load_state_dict(state)  # strict
+    assert any(not torch.equal(state[k], own[k]) for k in own)
+    scratch = demo_config(DemoPlan(pretrained=False), tmp_path / "data")
+    assert scratch.train.init_from == "" and scratch.train.lr == get_preset("tiny").train.lr
+    quick = demo_config(DemoPlan(quick=True), tmp_path / "data")
+    assert quick.train.init_from == ""  # the micro model has no shipped weights

@@ -406,3 +406,20 @@ def test_transparency_warmup_holds_back_only_the_head_for_n_steps(tmp_path):
         standin_config(transparency_warmup=-1)
     with pytest.raises(ConfigError, match="needs a particle model"):
         make_trainer(tmp_path / "b", standin_config(transparency_warmup=2))  # the plain stand-in
+
+
+def test_progress_bar_shows_the_time_left_under_a_time_limit(tmp_path):
+    import time
+
+    from lpwm.train.monitor import RunMonitor
+
+    mon = RunMonitor(tmp_path, enabled=True, start_step=0, total_steps=100_000, progress=True,
+                     tensorboard=False)
+    try:
+        mon.show({"loss": 1.0})
+        assert "time_left" not in (mon._bar.postfix or "")  # no limit: steps only
+        mon.time_limit(time.monotonic(), 150.0)
+        mon.show({"loss": 1.0})
+        assert "time_left=2:2" in mon._bar.postfix  # 2:30 or 2:29 left
+    finally:
+        mon.close()

@@ -3,14 +3,17 @@
 1. DIR/data: the built-in stochastic bouncing-balls dataset (`balls-stochastic`, at the preset's
    image size), reused when a previous demo made the same one;
 2. DIR/run: the `tiny` preset trained on the CPU by `lpwm.train.trainer.Trainer` for a bounded
-   time (`train.max_minutes`; the run folder of a previous demo is replaced);
+   time (`train.max_minutes`; the run folder of a previous demo is replaced). By default it
+   starts from the weights that ship with the package (`lpwm/assets/demo-tiny`, made by the
+   project's own `lpwm train` command on this very dataset, see its README) and fine-tunes them
+   for DEMO_MINUTES; `--from-scratch` trains from random weights instead (SCRATCH_MINUTES);
 3. DIR/run/eval.json: the evaluation protocol (latent-action-conditioned prediction, PSNR/SSIM
    over the predicted frames) beside the copy-last-frame baseline;
 4. DIR/run/viz/decomposition.png, DIR/run/videos/rollout.{gif,mp4} and DIR/run/report.html.
 
-With the default 13 training minutes the whole demo takes about 13.5 minutes on a 2-core machine
-(the steps the time allows depend on the machine; `--steps` caps them). `--quick` swaps in a
-micro model and a handful of steps (a smoke test, seconds).
+With the defaults the whole demo takes about 3.5 minutes on a 2-core machine, plus the time
+`make demo` needs to create the virtual environment the first time. `--quick` swaps in a micro
+model and a handful of steps (a smoke test, seconds).
 """
 from __future__ import annotations
 
@@ -25,7 +28,20 @@ from lpwm.config import LpwmConfig, get_preset
 
 GENERATOR = "balls-stochastic"
 COND, PRED = 4, 8  # evaluation: 4 conditioning frames (T = 4 allows up to 5), 8 predicted
-DEMO_MINUTES = 13.0
+DEMO_MINUTES = 3.0  # fine-tuning the shipped weights
+SCRATCH_MINUTES = 13.0  # --from-scratch
+PRETRAINED = "demo-tiny"  # lpwm/assets/<name>/model.safetensors: the tiny preset's weights
+FINETUNE_LR = 2e-4  # the tiny preset trains at 1e-3; a fresh Adam at that rate would first
+# undo part of what the shipped weights learned
+
+
+def pretrained_weights(name: str = PRETRAINED) -> Path:
+    """The weights file of a model that ships with the package (lpwm/assets/NAME)."""
+    path = Path(__file__).parent / "assets" / name / "model.safetensors"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the packaged demo weights are missing from this "
+                                "installation; reinstall lpwm or run `lpwm demo --from-scratch`")
+    return path
 
 
 @dataclass
@@ -39,6 +55,7 @@ class DemoPlan:
     steps: int = 100_000  # the time limit ends training first
     seed: int = 0
     quick: bool = False
+    pretrained: bool = True  # fine-tune the shipped weights (tiny preset only)
 
 
 @dataclass
@@ -80,7 +97,15 @@ def demo_config(plan: DemoPlan, data: Path) -> LpwmConfig:
     cfg.train.log_every = 5 if plan.quick else 10
     cfg.train.eval_every = 0
     cfg.train.seed = plan.seed
+    if uses_pretrained(plan):
+        cfg.train.init_from = str(pretrained_weights())
+        cfg.train.lr = FINETUNE_LR
     return cfg.validate()
+
+
+def uses_pretrained(plan: DemoPlan) -> bool:
+    """Whether the plan fine-tunes the shipped weights (made for the tiny preset only)."""
+    return plan.pretrained and not plan.quick and plan.preset == "tiny"
 
 
 def choose_threads(log: Callable[[str], None]) -> int:
@@ -156,8 +181,10 @@ def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
     seconds["data"] = time.monotonic() - t0
 
     t = time.monotonic()
-    log(f"[2/5] training {'a micro model' if plan.quick else 'the ' + plan.preset + ' preset'} for at most "
-        f"{plan.minutes:g} min / {plan.steps} steps in {run}")
+    what = "a micro model" if plan.quick else f"the {plan.preset} preset"
+    if uses_pretrained(plan):
+        what = f"the {plan.preset} preset from its shipped weights ({PRETRAINED})"
+    log(f"[2/5] training {what} for at most {plan.minutes:g} min / {plan.steps} steps in {run}")
     if cfg.train.device in ("auto", "cpu") and not torch.cuda.is_available():
         choose_threads(log)
     trainer = Trainer(cfg, run, overwrite=True, progress=progress, tensorboard=False)
@@ -205,15 +232,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=wrap("The end-to-end demo: the balls-stochastic dataset, a preset (tiny) trained "
                          "for --minutes, the evaluation against the copy-last-frame baseline, the "
                          "decomposition picture, a rollout video and the HTML report "
-                         f"(DIR/run/report.html). About {DEMO_MINUTES + 0.5:g} minutes on a 2-core "
-                         "CPU with the defaults."),
-        epilog="example:\n  lpwm demo --out runs/demo\n  lpwm demo --out /tmp/demo --quick",
+                         "(DIR/run/report.html). By default the tiny preset starts from weights "
+                         "that ship with lpwm (trained by `lpwm train` on the same data) and is "
+                         f"fine-tuned for {DEMO_MINUTES:g} minutes: about {DEMO_MINUTES + 0.5:g} "
+                         "minutes on a 2-core CPU."),
+        epilog=("examples:\n  lpwm demo --out runs/demo\n  lpwm demo --out runs/demo-scratch --from-scratch\n"
+                "  lpwm demo --out /tmp/demo --quick"),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     d = DemoPlan()
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="demo folder (data/ and run/)")
     p.add_argument("--preset", default=d.preset, help=f"model preset (default {d.preset})")
-    p.add_argument("--minutes", type=float, default=d.minutes,
-                   help=f"training time limit in minutes (default {d.minutes:g})")
+    p.add_argument("--minutes", type=float, default=None,
+                   help=f"training time limit in minutes (default {DEMO_MINUTES:g}, "
+                        f"{SCRATCH_MINUTES:g} with --from-scratch)")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="train from random weights instead of fine-tuning the shipped ones")
     p.add_argument("--steps", type=int, default=None, help="training steps at most (default: the time decides)")
     p.add_argument("--episodes", type=int, default=None, help=f"episodes to generate (default {d.episodes})")
     p.add_argument("--frames", type=int, default=None, help=f"frames per episode (default {d.frames})")
@@ -226,13 +259,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_demo_cli(args: argparse.Namespace) -> int:
     """Entry point of `lpwm demo`."""
+    if args.minutes is None:
+        args.minutes = SCRATCH_MINUTES if args.from_scratch else DEMO_MINUTES
     if args.minutes <= 0:
         raise ValueError(f"--minutes {args.minutes}: must be > 0")
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps {args.steps}: must be >= 1")
     if args.episodes is not None and args.episodes < 10:
         raise ValueError(f"--episodes {args.episodes}: need at least 10 (so that the test split has one)")
-    plan = DemoPlan(preset=args.preset, minutes=args.minutes, seed=args.seed, quick=args.quick)
+    plan = DemoPlan(preset=args.preset, minutes=args.minutes, seed=args.seed, quick=args.quick,
+                    pretrained=not args.from_scratch)
     if args.quick:
         plan.episodes, plan.steps, plan.frames = 12, 3, COND + PRED
     for name in ("episodes", "steps", "frames"):

@@ -33,6 +33,7 @@ class RunMonitor:
         self._metrics = None
         self._tb = None
         self._bar = None
+        self._deadline: float | None = None  # time.monotonic() at which train.max_minutes ends
         self.tb_error: str | None = None
         if not enabled:
             return
@@ -78,11 +79,20 @@ class RunMonitor:
         if self._bar is not None:
             self._bar.update(n)
 
+    def time_limit(self, t_start: float, seconds: float) -> None:
+        """Show the time left before a time limit (`train.max_minutes`) that started at
+        `t_start` (time.monotonic()) on the bar, whose own ETA counts only steps."""
+        self._deadline = t_start + seconds if seconds > 0 else None
+
     def show(self, values: dict[str, float]) -> None:
-        """Put the loss and the health signals present in `values` on the progress bar."""
+        """Put the loss and the health signals present in `values` on the progress bar (and
+        the time left under a time limit)."""
         if self._bar is None:
             return
         shown = {k: _short(values[k]) for k in ("loss",) + HEALTH_KEYS if k in values}
+        if self._deadline is not None:
+            left = max(0, int(self._deadline - time.monotonic()))
+            shown["time_left"] = f"{left // 60}:{left % 60:02d}"
         self._bar.set_postfix(shown, refresh=False)
 
     def image(self, step: int, name: str, grid: np.ndarray) -> Path | None:
