@@ -12,6 +12,12 @@ clip and as mean ± std over the clips:
   its conditioning, the error rises;
 - change: mean |frames(true) - frames(shuffled)|, how much the conditioning moves the prediction;
 - mse_oracle: latent actions inferred from the ground truth (mode "latent_action"), a floor;
+- agent_px (balls-action): mean distance in pixels between the true agent (ball 0) and the
+  centroid of agent-coloured pixels in the generated frames (`agent_error`), with the true and
+  the shuffled actions; agent_px_gt is the tracker's error on the ground truth frames;
+- KL(context) (actions, goal): the objective's KL between the inverse model's latent actions
+  and the latent policy on test windows, with the clip's own conditioning and a shuffled one:
+  lower with its own when the latent policy uses the conditioning (`context_kl`);
 - vs_none: mse_true of the unconditioned (`none`) model minus this model's, per clip (positive:
   this model is closer to the ground truth), and the fraction of clips it wins.
 
@@ -35,8 +41,9 @@ preset's particles and world sizes, the balls-action default).
         --variants none,actions --steps 1500 --clips 64 --ckpt-dir /tmp/cond/ckpt \\
         --out /tmp/cond/balls_action.json
 
-With `--ckpt-dir` each trained model is saved as DIR/<variant>.pt; `--reuse` loads a saved one
-instead of training it again (the step count must match). Numbers are in docs/conditioning.md.
+With `--ckpt-dir` each trained model is saved as DIR/<variant>.pt (weights, Adam state, history;
+read back with weights_only=True); `--reuse` loads a saved one instead of training it again (the
+step count must match), `--continue` trains a saved shorter run on to `--steps`. Numbers are in docs/conditioning.md.
 """
 from __future__ import annotations
 
@@ -44,7 +51,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Optional
 
@@ -136,9 +143,15 @@ def check_data(data: Path, variants: list[str]) -> None:
 
 
 def train(variant: str, data: Path, steps: int, batch_size: int, lr: float, seed: int,
-          log_every: int, kind: str):
-    """Train one variant; returns (model, views, history, seconds). The same seed gives every
-    variant the same initial draws for the shared modules' order and the same data order."""
+          log_every: int, kind: str, start: Optional[dict] = None):
+    """Train one variant; returns (model, views, history, seconds, state). The same seed gives
+    every variant the same initial draws for the shared modules' order and the same data order.
+
+    `start` (a saved state, see `load_or_train`) continues a shorter run from its step + 1 to
+    `steps`: its weights, history and time, its Adam state when saved (files of older versions of
+    this script have none: a fresh Adam, said), and the same data order (the draws of the steps
+    done are replayed). Dropout draws are not restored, so a continued run is close to, not
+    bit-equal with, an uninterrupted one. `state` is what `load_or_train` saves."""
     spec = dict(VARIANTS[variant])
     views = spec.pop("views")
     torch.manual_seed(seed)
@@ -146,10 +159,20 @@ def train(variant: str, data: Path, steps: int, batch_size: int, lr: float, seed
     ds = WindowDataset(data, "train", window=model.cfg.world.horizon + 1)
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr, eps=1e-6)
+    history, done, spent = [], 0, 0.0
+    if start is not None:
+        model.load_state_dict(start["state_dict"])
+        if "optimizer" in start:
+            opt.load_state_dict(start["optimizer"])
+        history, done, spent = list(start["history"]), start["steps"], start["seconds"]
+        for _ in range(done):  # the same data order as an uninterrupted run
+            torch.randint(len(ds), (batch_size,), generator=g)
+        print(f"  [{variant}] continuing from step {done}"
+              + ("" if "optimizer" in start else " with a fresh Adam (none saved)"), flush=True)
     loss_cfg = LossConfig()
     model.train()
-    history, t0 = [], time.time()
-    for step in range(1, steps + 1):
+    t0 = time.time() - spent
+    for step in range(done + 1, steps + 1):
         idx = torch.randint(len(ds), (batch_size,), generator=g).tolist()
         batch = select_views(collate(ds.__getitems__(idx)), views)
         loss, logs = model.compute_loss(batch, loss_cfg)
@@ -162,13 +185,48 @@ def train(variant: str, data: Path, steps: int, batch_size: int, lr: float, seed
                             "seconds": round(time.time() - t0, 1)})
             print(f"  [{variant}] step {step:4d} loss {logs['loss']:.2f} psnr {logs['psnr']:.2f} "
                   f"kl_ctx {logs['loss_kl_context']:.3f} ({time.time() - t0:.0f}s)", flush=True)
-    return model, views, history, time.time() - t0
+    seconds = time.time() - t0
+    state = {"state_dict": model.state_dict(), "optimizer": opt.state_dict(),
+             "history": history, "seconds": seconds}
+    return model, views, history, seconds, state
 
 
 def per_clip_mse(frames: torch.Tensor, gt: torch.Tensor, views: int) -> np.ndarray:
     """mse per clip [B] of generated frames [B*V, h, 3, H, W] against gt (views averaged)."""
     err = ((frames - gt) ** 2).flatten(1).mean(1)
     return err.view(-1, views).mean(1).numpy()
+
+
+def agent_error(frames: torch.Tensor, batch: Batch, cond: int) -> Optional[np.ndarray]:
+    """How far the generated agent is from the true one: per clip, the mean distance in pixels
+    (over the generated frames) between object 0's true position (``batch.states`` [B, F, N, 5],
+    y, x in [-1, 1]) and the centroid of the agent-coloured pixels of frames [B, h, 3, H, W].
+
+    The agent's colour is read from the last conditioning frame at its true centre. Pixels count
+    with weight max(0, 1 - |pixel - colour| / 0.3); a frame with less than half a pixel of that
+    colour (the agent vanished) counts its centroid at the image centre. None without states
+    (pusher) or with several views.
+    """
+    if batch.states is None or batch.frames.shape[2] != 1:
+        return None
+    B, h, _, H, W = frames.shape
+    pos = (batch.states[:, :, 0, :2].float() + 1.0) * torch.tensor([H, W]) / 2  # [B, F, 2] px
+    gt = batch.images()[:, :, 0]  # [B, F, 3, H, W]
+    yx = pos[:, cond - 1].floor().long()
+    y, x = yx[:, 0].clamp(0, H - 1), yx[:, 1].clamp(0, W - 1)
+    color = gt[torch.arange(B), cond - 1, :, y, x]  # [B, 3]
+    dist = (frames - color[:, None, :, None, None]).norm(dim=2)  # [B, h, H, W]
+    w = (1.0 - dist / 0.3).clamp(min=0.0)
+    gy = (torch.arange(H, dtype=torch.float32) + 0.5)[:, None].expand(H, W)
+    gx = (torch.arange(W, dtype=torch.float32) + 0.5)[None, :].expand(H, W)
+    mass = w.sum((2, 3))  # [B, h]
+    cy = (w * gy).sum((2, 3)) / mass.clamp(min=1e-6)
+    cx = (w * gx).sum((2, 3)) / mass.clamp(min=1e-6)
+    lost = mass < 0.5
+    cy, cx = torch.where(lost, H / 2, cy), torch.where(lost, W / 2, cx)
+    true = pos[:, cond:cond + h]
+    err = torch.sqrt((cy - true[..., 0]) ** 2 + (cx - true[..., 1]) ** 2)  # [B, h]
+    return err.mean(1).numpy()
 
 
 @torch.no_grad()
@@ -183,6 +241,9 @@ def evaluate(model, variant: str, views: int, data: Path, cond: int, horizon: in
     gt = batch.images().transpose(1, 2).flatten(0, 1)[:, cond:]  # [B*V, h, 3, H, W]
     other = shuffled(batch, variant)
     out: dict = {"clips": len(idx)}
+    gt_err = agent_error(gt.view(len(idx), views, *gt.shape[1:])[:, 0], batch, cond)
+    if gt_err is not None:  # the tracker on the ground truth itself: its own error
+        out["agent_px_gt"] = gt_err
     for name, det in (("det", True), ("sampled", False)):
         def roll(**kw):
             torch.manual_seed(seed + 1)  # the same policy noise for every model and conditioning
@@ -195,10 +256,61 @@ def evaluate(model, variant: str, views: int, data: Path, cond: int, horizon: in
             m["mse_shuffled"] = per_clip_mse(shuf.frames[:, cond:], gt, views)
             diff = (true.frames[:, cond:] - shuf.frames[:, cond:]).abs().flatten(1).mean(1)
             m["change"] = diff.view(-1, views).mean(1).numpy()
+        if gt_err is not None:
+            m["agent_px_true"] = agent_error(true.frames[:, cond:], batch, cond)
+            if other:
+                m["agent_px_shuffled"] = agent_error(shuf.frames[:, cond:], batch, cond)
         m["psnr_true"] = 10 * np.log10(1.0 / np.maximum(m["mse_true"], 1e-10))
         if "mse_shuffled" in m:
             m["psnr_shuffled"] = 10 * np.log10(1.0 / np.maximum(m["mse_shuffled"], 1e-10))
         out[name] = m
+    return out
+
+
+def take(batch: Batch, i: int) -> Batch:
+    """Clip i of a batch, as a batch of one."""
+    kw = {}
+    for f in fields(batch):
+        v = getattr(batch, f.name)
+        kw[f.name] = v[i:i + 1] if isinstance(v, torch.Tensor) else ([v[i]] if isinstance(v, list) else v)
+    return Batch(**kw)
+
+
+@torch.no_grad()
+def context_kl(model, variant: str, views: int, data: Path, n_clips: int, seed: int) -> Optional[dict]:
+    """Does the latent policy use its conditioning? Per test window of T + 1 frames, the
+    training objective's KL(context) (the inverse model's latent actions against the
+    conditioned latent policy, nats) with the clip's own actions or goal and with another
+    clip's (rolled by half the clips, as `shuffled`); the same noise for both. A policy that
+    uses the conditioning gets the lower KL with the clip's own. None for `none` and language."""
+    if variant not in ("actions", "views2", "goal"):
+        return None
+    model.eval()
+    ds = WindowDataset(data, "test", window=model.cfg.world.horizon + 1, short="skip")
+    idx = np.linspace(0, len(ds) - 1, min(n_clips, len(ds))).astype(int).tolist()
+    full = select_views(collate(ds.__getitems__(idx)), views)
+    other = replace(full, **shuffled(full, variant))
+    out = {"kl_true": [], "kl_shuffled": []}
+    for i in range(len(idx)):
+        for key, b in (("kl_true", full), ("kl_shuffled", other)):
+            torch.manual_seed(seed + 2)
+            _, logs = model.compute_loss(take(b, i), LossConfig())
+            out[key].append(float(logs["loss_kl_context"]))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def copy_last(data: Path, cond: int, horizon: int, n_clips: int) -> dict:
+    """The copy-last-frame baseline on the same test clips (first view): per-clip mse and, with
+    states, agent_px."""
+    ds = WindowDataset(data, "test", window=cond + horizon, short="skip")
+    idx = np.linspace(0, len(ds) - 1, min(n_clips, len(ds))).astype(int).tolist()
+    batch = collate(ds.__getitems__(idx))
+    x = batch.images()[:, :, 0]  # [B, F, 3, H, W]
+    pred = x[:, cond - 1:cond].expand(-1, horizon, -1, -1, -1)
+    out = {"mse": ((pred - x[:, cond:]) ** 2).flatten(1).mean(1).numpy()}
+    px = agent_error(pred, batch, cond)
+    if px is not None:
+        out["agent_px"] = px
     return out
 
 
@@ -212,27 +324,35 @@ def fmt(x: np.ndarray, digits: int = 5) -> str:
 
 
 def load_or_train(variant: str, args, ckpt_dir: Optional[Path]):
-    """A trained model of `variant`: from ckpt_dir/<variant>.pt with --reuse, else trained (and
-    saved there when ckpt_dir is given). Returns (model, views, history, seconds)."""
+    """A trained model of `variant`: from ckpt_dir/<variant>.pt with --reuse (trained for
+    --steps), continued from a shorter saved run with --continue, else trained; saved to
+    ckpt_dir when given (read back with weights_only=True). Returns (model, views, history,
+    seconds)."""
     path = ckpt_dir / f"{variant}.pt" if ckpt_dir else None
-    if path is not None and args.reuse and path.is_file():
-        saved = torch.load(path, map_location="cpu", weights_only=False)
-        if saved["steps"] != args.steps or saved["model"] != args.model:
-            raise SystemExit(f"{path}: trained for {saved['steps']} steps with --model "
-                             f"{saved['model']}, not {args.steps} / {args.model}; drop --reuse")
+    saved = None
+    if path is not None and (args.reuse or args.continue_) and path.is_file():
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        if saved["model"] != args.model:
+            raise SystemExit(f"{path}: trained with --model {saved['model']}, not {args.model}")
+        if saved["steps"] > args.steps or (not args.continue_ and saved["steps"] != args.steps):
+            raise SystemExit(f"{path}: trained for {saved['steps']} steps, not {args.steps}; "
+                             + ("raise --steps" if args.continue_ else
+                                "drop --reuse, or --continue to train on to --steps"))
+    if saved is not None and saved["steps"] == args.steps:
         spec = dict(VARIANTS[variant])
         views = spec.pop("views")
         model = build_model(model_config(views, args.model, **spec))
         model.load_state_dict(saved["state_dict"])
         print(f"{variant}: loaded {path}", flush=True)
         return model, views, saved["history"], saved["seconds"]
-    model, views, history, seconds = train(variant, args.data, args.steps, args.batch_size,
-                                           args.lr, args.seed, max(1, args.steps // 10),
-                                           args.model)
+    model, views, history, seconds, state = train(
+        variant, args.data, args.steps, args.batch_size, args.lr, args.seed,
+        max(1, args.steps // 10), args.model, start=saved)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"state_dict": model.state_dict(), "steps": args.steps, "model": args.model,
-                    "history": history, "seconds": seconds}, path)
+        tmp = path.with_suffix(".pt.tmp")
+        torch.save({**state, "steps": args.steps, "model": args.model}, tmp)
+        tmp.replace(path)
     return model, views, history, seconds
 
 
@@ -251,6 +371,11 @@ def compare(evals: dict, results: dict) -> None:
             res[name]["vs_none"] = {**summary(gain), "wins": float((gain > 0).mean())}
             print(f"{variant} [{name}] vs none: mse(none) - mse(true) = {fmt(gain)}, "
                   f"wins {100 * (gain > 0).mean():.0f}% of {len(gain)} clips", flush=True)
+            if "agent_px_true" in ev[name]:
+                px = evals["none"][name]["agent_px_true"] - ev[name]["agent_px_true"]
+                res[name]["agent_px_vs_none"] = {**summary(px), "wins": float((px > 0).mean())}
+                print(f"{variant} [{name}] vs none: agent px(none) - px(true) = {fmt(px, 3)}, "
+                      f"wins {100 * (px > 0).mean():.0f}%", flush=True)
 
 
 def main(argv=None) -> int:
@@ -273,6 +398,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--ckpt-dir", type=Path, help="save each trained model as DIR/<variant>.pt")
     ap.add_argument("--reuse", action="store_true", help="load models saved in --ckpt-dir")
+    ap.add_argument("--continue", dest="continue_", action="store_true",
+                    help="train models saved in --ckpt-dir with fewer steps on to --steps")
     ap.add_argument("--out", type=Path, help="write the results as JSON")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -295,6 +422,9 @@ def main(argv=None) -> int:
     check_data(args.data, variants)
     results = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                "variants": {}}
+    base = copy_last(args.data, args.cond, args.horizon, args.clips)
+    results["copy_last"] = {k: summary(v) for k, v in base.items()}
+    print("copy-last baseline: " + ", ".join(f"{k}={fmt(v)}" for k, v in base.items()), flush=True)
     evals = {}
     for variant in variants:
         model, views, history, seconds = load_or_train(variant, args, args.ckpt_dir)
@@ -303,11 +433,21 @@ def main(argv=None) -> int:
         evals[variant] = ev
         res = {"train_seconds": round(seconds, 1), "steps": args.steps, "history": history,
                "clips": ev["clips"]}
+        if "agent_px_gt" in ev:
+            res["agent_px_gt"] = summary(ev["agent_px_gt"])
         for name in ("det", "sampled"):
             res[name] = {k: summary(v) for k, v in ev[name].items()}
             print(f"{variant} [{name}]: " + ", ".join(f"{k}={fmt(v)}" for k, v in ev[name].items()
                                                       if not k.startswith("psnr"))
                   + f", psnr_true={fmt(ev[name]['psnr_true'], 2)}", flush=True)
+        kl = context_kl(model, variant, views, args.data, args.clips, args.seed)
+        if kl is not None:
+            gap = kl["kl_shuffled"] - kl["kl_true"]
+            res["context_kl"] = {**{k: summary(v) for k, v in kl.items()},
+                                 "gap": {**summary(gap), "wins": float((gap > 0).mean())}}
+            print(f"{variant} KL(context): own {fmt(kl['kl_true'], 3)}, shuffled "
+                  f"{fmt(kl['kl_shuffled'], 3)}, lower with its own in {100 * (gap > 0).mean():.0f}% "
+                  f"of {len(gap)} windows", flush=True)
         results["variants"][variant] = res
         compare(evals, results)
         if args.out:
