@@ -62,6 +62,7 @@ from lpwm.conditioning import conditioned_rollout
 from lpwm.config import LossConfig, ModelConfig, ParticleConfig, WorldConfig, get_preset
 from lpwm.data.dataset import WindowDataset, collate
 from lpwm.data.format import read_index
+from lpwm.eval.protocol import copy_last_frames
 from lpwm.types import Batch
 from lpwm.world_model import build_model
 
@@ -229,19 +230,25 @@ def agent_error(frames: torch.Tensor, batch: Batch, cond: int) -> Optional[np.nd
     return err.mean(1).numpy()
 
 
+def test_clips(data: Path, window: int, n_clips: int) -> Batch:
+    """`n_clips` windows of `window` frames spread evenly over the test split, as one batch."""
+    ds = WindowDataset(data, "test", window=window, short="skip")
+    idx = np.linspace(0, len(ds) - 1, min(n_clips, len(ds))).astype(int).tolist()
+    return collate(ds.__getitems__(idx))
+
+
 @torch.no_grad()
 def evaluate(model, variant: str, views: int, data: Path, cond: int, horizon: int,
              n_clips: int, seed: int) -> dict:
     """Per-clip metrics of one model on `n_clips` test clips (module docstring); returns
     {"det": {metric: [B] array}, "sampled": {...}, "clips": B}."""
     model.eval()
-    ds = WindowDataset(data, "test", window=cond + horizon, short="skip")
-    idx = np.linspace(0, len(ds) - 1, min(n_clips, len(ds))).astype(int).tolist()
-    batch = select_views(collate(ds.__getitems__(idx)), views)
+    batch = select_views(test_clips(data, cond + horizon, n_clips), views)
+    B = batch.frames.shape[0]
     gt = batch.images().transpose(1, 2).flatten(0, 1)[:, cond:]  # [B*V, h, 3, H, W]
     other = shuffled(batch, variant)
-    out: dict = {"clips": len(idx)}
-    gt_err = agent_error(gt.view(len(idx), views, *gt.shape[1:])[:, 0], batch, cond)
+    out: dict = {"clips": B}
+    gt_err = agent_error(gt.view(B, views, *gt.shape[1:])[:, 0], batch, cond)
     if gt_err is not None:  # the tracker on the ground truth itself: its own error
         out["agent_px_gt"] = gt_err
     for name, det in (("det", True), ("sampled", False)):
@@ -286,12 +293,10 @@ def context_kl(model, variant: str, views: int, data: Path, n_clips: int, seed: 
     if variant not in ("actions", "views2", "goal"):
         return None
     model.eval()
-    ds = WindowDataset(data, "test", window=model.cfg.world.horizon + 1, short="skip")
-    idx = np.linspace(0, len(ds) - 1, min(n_clips, len(ds))).astype(int).tolist()
-    full = select_views(collate(ds.__getitems__(idx)), views)
+    full = select_views(test_clips(data, model.cfg.world.horizon + 1, n_clips), views)
     other = replace(full, **shuffled(full, variant))
     out = {"kl_true": [], "kl_shuffled": []}
-    for i in range(len(idx)):
+    for i in range(full.frames.shape[0]):
         for key, b in (("kl_true", full), ("kl_shuffled", other)):
             torch.manual_seed(seed + 2)
             _, logs = model.compute_loss(take(b, i), LossConfig())
@@ -302,11 +307,9 @@ def context_kl(model, variant: str, views: int, data: Path, n_clips: int, seed: 
 def copy_last(data: Path, cond: int, horizon: int, n_clips: int) -> dict:
     """The copy-last-frame baseline on the same test clips (first view): per-clip mse and, with
     states, agent_px."""
-    ds = WindowDataset(data, "test", window=cond + horizon, short="skip")
-    idx = np.linspace(0, len(ds) - 1, min(n_clips, len(ds))).astype(int).tolist()
-    batch = collate(ds.__getitems__(idx))
+    batch = test_clips(data, cond + horizon, n_clips)
     x = batch.images()[:, :, 0]  # [B, F, 3, H, W]
-    pred = x[:, cond - 1:cond].expand(-1, horizon, -1, -1, -1)
+    pred = copy_last_frames(x, cond, horizon)[:, cond:]
     out = {"mse": ((pred - x[:, cond:]) ** 2).flatten(1).mean(1).numpy()}
     px = agent_error(pred, batch, cond)
     if px is not None:

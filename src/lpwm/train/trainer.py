@@ -321,7 +321,7 @@ class Trainer:
         tc = self.cfg.train
         t_start = time.monotonic()
         self._t_log, self._step_log = t_start, self.step
-        self.monitor.time_limit(t_start, 60.0 * self.cfg.train.max_minutes)
+        self.monitor.time_limit(t_start, 60.0 * tc.max_minutes)
         reason = "done"
         old_handler = self._install_sigterm()
         try:
