@@ -15,6 +15,9 @@ clip and as mean ± std over the clips:
 - agent_px (balls-action): mean distance in pixels between the true agent (ball 0) and the
   centroid of agent-coloured pixels in the generated frames (`agent_error`), with the true and
   the shuffled actions; agent_px_gt is the tracker's error on the ground truth frames;
+- agent_cover, agent_iou (balls-action, colour-free, `agent_cover`): the fraction of the true
+  agent's disc the generated frames fill with some object, and the intersection over union of
+  the generated and true object pixels, with the true and the shuffled actions;
 - KL(context) (actions, goal): the objective's KL between the inverse model's latent actions
   and the latent policy on test windows, with the clip's own conditioning and a shuffled one:
   lower with its own when the latent policy uses the conditioning (`context_kl`);
@@ -230,6 +233,44 @@ def agent_error(frames: torch.Tensor, batch: Batch, cond: int) -> Optional[np.nd
     return err.mean(1).numpy()
 
 
+def occupancy(frames: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
+    """Which pixels of frames [B, h, 3, H, W] show an object: bool [B, h, H, W], the colour more
+    than 0.15 (RGB distance) from the clip's background colour background [B, 3]."""
+    return (frames - background[:, None, :, None, None]).norm(dim=2) > 0.15
+
+
+def agent_cover(frames: torch.Tensor, batch: Batch, cond: int) -> Optional[dict]:
+    """Colour-free agent and object placement (a model may draw the right shapes in the wrong
+    colours early in training, which defeats `agent_error`): per clip, averaged over the
+    generated frames [B, h, 3, H, W],
+
+    - cover: the fraction of the true agent's disc (object 0's centre and radius from
+      ``batch.states``) that the generated frame fills with some object;
+    - iou: the intersection over union of the generated and the true object pixels (all objects;
+      a smeared or misplaced prediction lowers it).
+
+    The background colour is the median colour of the last conditioning frame. None without
+    states or with several views."""
+    if batch.states is None or batch.frames.shape[2] != 1:
+        return None
+    B, h, _, H, W = frames.shape
+    gt = batch.images()[:, :, 0]  # [B, F, 3, H, W]
+    background = gt[:, cond - 1].flatten(2).median(dim=2).values  # [B, 3]
+    pred_occ = occupancy(frames, background)
+    true_occ = occupancy(gt[:, cond:cond + h], background)
+    st = batch.states[:, cond:cond + h, 0].float()  # [B, h, 5]: y, x, vy, vx, radius in [-1, 1]
+    cy, cx = (st[..., 0] + 1) * H / 2, (st[..., 1] + 1) * W / 2
+    r = st[..., 4] * H / 2
+    gy = (torch.arange(H, dtype=torch.float32) + 0.5)[:, None]
+    gx = (torch.arange(W, dtype=torch.float32) + 0.5)[None, :]
+    disc = ((gy - cy[..., None, None]) ** 2 + (gx - cx[..., None, None]) ** 2
+            <= r[..., None, None] ** 2)  # [B, h, H, W]
+    cover = (pred_occ & disc).sum((2, 3)) / disc.sum((2, 3)).clamp(min=1)
+    inter = (pred_occ & true_occ).sum((2, 3)).float()
+    union = (pred_occ | true_occ).sum((2, 3)).clamp(min=1).float()
+    return {"cover": cover.mean(1).numpy(), "iou": (inter / union).mean(1).numpy()}
+
+
 def test_clips(data: Path, window: int, n_clips: int) -> Batch:
     """`n_clips` windows of `window` frames spread evenly over the test split, as one batch."""
     ds = WindowDataset(data, "test", window=window, short="skip")
@@ -267,6 +308,10 @@ def evaluate(model, variant: str, views: int, data: Path, cond: int, horizon: in
             m["agent_px_true"] = agent_error(true.frames[:, cond:], batch, cond)
             if other:
                 m["agent_px_shuffled"] = agent_error(shuf.frames[:, cond:], batch, cond)
+            for key, fr in (("true", true.frames), ("shuffled", shuf.frames if other else None)):
+                if fr is not None:
+                    for k, v in agent_cover(fr[:, cond:], batch, cond).items():
+                        m[f"agent_{k}_{key}"] = v
         m["psnr_true"] = 10 * np.log10(1.0 / np.maximum(m["mse_true"], 1e-10))
         if "mse_shuffled" in m:
             m["psnr_shuffled"] = 10 * np.log10(1.0 / np.maximum(m["mse_shuffled"], 1e-10))
@@ -314,6 +359,7 @@ def copy_last(data: Path, cond: int, horizon: int, n_clips: int) -> dict:
     px = agent_error(pred, batch, cond)
     if px is not None:
         out["agent_px"] = px
+        out.update({f"agent_{k}": v for k, v in agent_cover(pred, batch, cond).items()})
     return out
 
 
@@ -379,6 +425,11 @@ def compare(evals: dict, results: dict) -> None:
                 res[name]["agent_px_vs_none"] = {**summary(px), "wins": float((px > 0).mean())}
                 print(f"{variant} [{name}] vs none: agent px(none) - px(true) = {fmt(px, 3)}, "
                       f"wins {100 * (px > 0).mean():.0f}%", flush=True)
+            if "agent_cover_true" in ev[name]:
+                cv = ev[name]["agent_cover_true"] - evals["none"][name]["agent_cover_true"]
+                res[name]["agent_cover_vs_none"] = {**summary(cv), "wins": float((cv > 0).mean())}
+                print(f"{variant} [{name}] vs none: agent cover(true) - cover(none) = "
+                      f"{fmt(cv, 3)}, wins {100 * (cv > 0).mean():.0f}%", flush=True)
 
 
 def main(argv=None) -> int:
