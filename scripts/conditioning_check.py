@@ -106,6 +106,13 @@ def model_config(views: int = 1, kind: str = "check", **world) -> ModelConfig:
     return ModelConfig(particles=p, world=w)
 
 
+def build_variant(variant: str, kind: str):
+    """(model, views): a freshly initialised model of `variant` (VARIANTS) and `kind`."""
+    spec = dict(VARIANTS[variant])
+    views = spec.pop("views")
+    return build_model(model_config(views, kind, **spec)), views
+
+
 def select_views(batch: Batch, views: int) -> Batch:
     """Keep the first `views` views of a batch (frames [B, F, V, H, W, 3] and goal [B, V, ...])."""
     if batch.frames.shape[2] == views:
@@ -156,10 +163,8 @@ def train(variant: str, data: Path, steps: int, batch_size: int, lr: float, seed
     this script have none: a fresh Adam, said), and the same data order (the draws of the steps
     done are replayed). Dropout draws are not restored, so a continued run is close to, not
     bit-equal with, an uninterrupted one. `state` is what `load_or_train` saves."""
-    spec = dict(VARIANTS[variant])
-    views = spec.pop("views")
     torch.manual_seed(seed)
-    model = build_model(model_config(views, kind, **spec))
+    model, views = build_variant(variant, kind)
     ds = WindowDataset(data, "train", window=model.cfg.world.horizon + 1)
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr, eps=1e-6)
@@ -271,6 +276,13 @@ def agent_cover(frames: torch.Tensor, batch: Batch, cond: int) -> Optional[dict]
     return {"cover": cover.mean(1).numpy(), "iou": (inter / union).mean(1).numpy()}
 
 
+def agent_metrics(frames: torch.Tensor, batch: Batch, cond: int) -> dict:
+    """{"px": `agent_error`, "cover", "iou": `agent_cover`} per clip of generated frames
+    [B, h, 3, H, W]; {} without states or with several views."""
+    px = agent_error(frames, batch, cond)
+    return {} if px is None else {"px": px, **agent_cover(frames, batch, cond)}
+
+
 def test_clips(data: Path, window: int, n_clips: int) -> Batch:
     """`n_clips` windows of `window` frames spread evenly over the test split, as one batch."""
     ds = WindowDataset(data, "test", window=window, short="skip")
@@ -304,14 +316,10 @@ def evaluate(model, variant: str, views: int, data: Path, cond: int, horizon: in
             m["mse_shuffled"] = per_clip_mse(shuf.frames[:, cond:], gt, views)
             diff = (true.frames[:, cond:] - shuf.frames[:, cond:]).abs().flatten(1).mean(1)
             m["change"] = diff.view(-1, views).mean(1).numpy()
-        if gt_err is not None:
-            m["agent_px_true"] = agent_error(true.frames[:, cond:], batch, cond)
-            if other:
-                m["agent_px_shuffled"] = agent_error(shuf.frames[:, cond:], batch, cond)
-            for key, fr in (("true", true.frames), ("shuffled", shuf.frames if other else None)):
-                if fr is not None:
-                    for k, v in agent_cover(fr[:, cond:], batch, cond).items():
-                        m[f"agent_{k}_{key}"] = v
+        for key, r in (("true", true), ("shuffled", shuf if other else None)):
+            if r is not None:
+                for k, v in agent_metrics(r.frames[:, cond:], batch, cond).items():
+                    m[f"agent_{k}_{key}"] = v
         m["psnr_true"] = 10 * np.log10(1.0 / np.maximum(m["mse_true"], 1e-10))
         if "mse_shuffled" in m:
             m["psnr_shuffled"] = 10 * np.log10(1.0 / np.maximum(m["mse_shuffled"], 1e-10))
@@ -356,10 +364,7 @@ def copy_last(data: Path, cond: int, horizon: int, n_clips: int) -> dict:
     x = batch.images()[:, :, 0]  # [B, F, 3, H, W]
     pred = copy_last_frames(x, cond, horizon)[:, cond:]
     out = {"mse": ((pred - x[:, cond:]) ** 2).flatten(1).mean(1).numpy()}
-    px = agent_error(pred, batch, cond)
-    if px is not None:
-        out["agent_px"] = px
-        out.update({f"agent_{k}": v for k, v in agent_cover(pred, batch, cond).items()})
+    out.update({f"agent_{k}": v for k, v in agent_metrics(pred, batch, cond).items()})
     return out
 
 
@@ -388,9 +393,7 @@ def load_or_train(variant: str, args, ckpt_dir: Optional[Path]):
                              + ("raise --steps" if args.continue_ else
                                 "drop --reuse, or --continue to train on to --steps"))
     if saved is not None and saved["steps"] == args.steps:
-        spec = dict(VARIANTS[variant])
-        views = spec.pop("views")
-        model = build_model(model_config(views, args.model, **spec))
+        model, views = build_variant(variant, args.model)
         model.load_state_dict(saved["state_dict"])
         print(f"{variant}: loaded {path}", flush=True)
         return model, views, saved["history"], saved["seconds"]
@@ -420,16 +423,13 @@ def compare(evals: dict, results: dict) -> None:
             res[name]["vs_none"] = {**summary(gain), "wins": float((gain > 0).mean())}
             print(f"{variant} [{name}] vs none: mse(none) - mse(true) = {fmt(gain)}, "
                   f"wins {100 * (gain > 0).mean():.0f}% of {len(gain)} clips", flush=True)
-            if "agent_px_true" in ev[name]:
-                px = evals["none"][name]["agent_px_true"] - ev[name]["agent_px_true"]
-                res[name]["agent_px_vs_none"] = {**summary(px), "wins": float((px > 0).mean())}
-                print(f"{variant} [{name}] vs none: agent px(none) - px(true) = {fmt(px, 3)}, "
-                      f"wins {100 * (px > 0).mean():.0f}%", flush=True)
-            if "agent_cover_true" in ev[name]:
-                cv = ev[name]["agent_cover_true"] - evals["none"][name]["agent_cover_true"]
-                res[name]["agent_cover_vs_none"] = {**summary(cv), "wins": float((cv > 0).mean())}
-                print(f"{variant} [{name}] vs none: agent cover(true) - cover(none) = "
-                      f"{fmt(cv, 3)}, wins {100 * (cv > 0).mean():.0f}%", flush=True)
+            for key, sign in (("agent_px", -1.0), ("agent_cover", 1.0)):  # px: lower is better
+                if f"{key}_true" not in ev[name]:
+                    continue
+                d = sign * (ev[name][f"{key}_true"] - evals["none"][name][f"{key}_true"])
+                res[name][f"{key}_vs_none"] = {**summary(d), "wins": float((d > 0).mean())}
+                print(f"{variant} [{name}] vs none: {key} gain = {fmt(d, 3)}, "
+                      f"wins {100 * (d > 0).mean():.0f}%", flush=True)
 
 
 def main(argv=None) -> int:

@@ -66,10 +66,7 @@ def one_agent_clips(check, tmp_path_factory):
 def trained(check, variant: str):
     from safetensors.torch import load_file
 
-    from lpwm.world_model import build_model
-
-    spec = dict(check.VARIANTS[variant])
-    model = build_model(check.model_config(spec.pop("views"), "tiny", **spec))
+    model, _ = check.build_variant(variant, "tiny")
     weights = load_file(str(ASSET / f"{variant}.safetensors"))
     model.load_state_dict({k: v.float() for k, v in weights.items()}, strict=True)
     return model.eval()
