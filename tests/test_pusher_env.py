@@ -77,6 +77,33 @@ def test_hindsight_instruction_reports_the_moved_object(env):
                                                   f"{info['instruction'].split(' to ', 1)[1]}")
 
 
+def test_large_objects_are_drawn_larger_and_still_solvable(env):
+    """object_size / stick_radius: bigger objects cover more pixels, start where the stick can get
+    behind them, and the expert still solves the tasks."""
+    from lpwm.envs import make_env
+    from lpwm.envs.pusher import expert_action
+
+    big = make_env("pusher", image_size=32, views=1, num_objects=1, object_size=0.055, stick_radius=0.03)
+    small = make_env("pusher", image_size=32, views=1, num_objects=1)
+    try:
+        def object_pixels(img):  # object pixels: saturated colours (table, floor, walls and stick are not)
+            img = img.astype(int)
+            return int((img.max(-1) - img.min(-1) > 100).sum())
+
+        drawn = [(object_pixels(big.reset(seed=s)[0][0]), object_pixels(small.reset(seed=s)[0][0])) for s in range(4)]
+        assert all(b > 1.8 * s for b, s in drawn), drawn
+        u = big.unwrapped
+        assert u.stick_bound < 0.28 and u.geom_radius("stick") == pytest.approx(0.03)
+        for s in range(8):
+            big.reset(seed=s)
+            assert np.abs(u.object_xy()).max() <= u._layout + 1e-9
+        solved = [_run(big, lambda: expert_action(big), seed) for seed in range(6)]
+        assert sum(solved) >= 5, solved
+    finally:
+        big.close()
+        small.close()
+
+
 def test_bad_arguments():
     if importlib.util.find_spec("gymnasium") is None or importlib.util.find_spec("mujoco") is None:
         pytest.skip("needs gymnasium and mujoco")
@@ -84,6 +111,10 @@ def test_bad_arguments():
 
     with pytest.raises(ValueError, match="views"):
         make_env("pusher", views=3)
+    with pytest.raises(ValueError, match="stick_radius"):
+        make_env("pusher", stick_radius=0.2)
+    with pytest.raises(ValueError, match="object_size"):
+        make_env("pusher", object_size=0.0)
     if importlib.util.find_spec("ogbench") is not None:
         with pytest.raises(ValueError, match="unknown environment"):
             make_env("no-such-env")

@@ -20,8 +20,6 @@ from typing import Optional
 
 import numpy as np
 
-from lpwm.envs.pusher import STICK_RADIUS
-
 
 def _toward(env, stick: np.ndarray, point: np.ndarray) -> np.ndarray:
     """Normalised action moving the stick towards `point`, at most max_delta per step."""
@@ -47,8 +45,8 @@ def clean_action(env) -> np.ndarray:
     rel = stick - obj
     along, lateral = float(rel @ d), float(rel @ n)
     half = env.object_size
-    reach = half * np.sqrt(2.0) + STICK_RADIUS  # stick centre to object centre when touching a corner
-    contact = half + STICK_RADIUS               # ... when touching a face
+    reach = half * np.sqrt(2.0) + env.stick_radius  # stick centre to object centre when touching a corner
+    contact = half + env.stick_radius               # ... when touching a face
     pushing = env.expert_state.get("pushing", False)
     lat_ok = abs(lateral) < (0.9 if pushing else 0.5) * half
     behind = along < -(0.6 if pushing else 0.85) * contact

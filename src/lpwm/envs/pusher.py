@@ -40,8 +40,8 @@ REGIONS = {"center": (0.0, 0.0), "left": (-0.17, 0.0), "right": (0.17, 0.0), "to
 TEMPLATES = ("push the {obj} to {where}", "move the {obj} to {where}", "slide the {obj} to {where}")
 CAMERAS = {"front": ((0.0, -0.5, 0.64), (0.0, 0.01, 0.0)), "side": ((0.6, -0.2, 0.56), (0.03, 0.0, 0.0))}
 TABLE = 0.3          # the table top is [-TABLE, TABLE]^2
-STICK_BOUND = 0.28   # the stick centre stays in [-STICK_BOUND, STICK_BOUND]^2
-STICK_RADIUS = 0.015
+STICK_BOUND = 0.28   # the stick centre stays in [-STICK_BOUND, STICK_BOUND]^2 (default radius)
+STICK_RADIUS = 0.015  # default stick radius (m)
 SLOTS = 3            # object bodies per shape in the model (unused ones are parked off the table)
 
 
@@ -50,7 +50,7 @@ def region_phrase(region: str) -> str:
     return f"the {region} corner" if " " in region else f"the {region}"
 
 
-def _model_xml(image_size: int, size: float) -> str:
+def _model_xml(image_size: int, size: float, stick_radius: float = STICK_RADIUS) -> str:
     cams = "".join(f'<camera name="{n}" pos="{p[0]} {p[1]} {p[2]}" xyaxes="{look_at_xyaxes(p, t)}" fovy="45"/>'
                    for n, (p, t) in CAMERAS.items())
     bodies = []
@@ -84,7 +84,7 @@ def _model_xml(image_size: int, size: float) -> str:
     <body name="stick" pos="0 0 0.055">
       <joint name="stick_x" type="slide" axis="1 0 0" damping="5"/>
       <joint name="stick_y" type="slide" axis="0 1 0" damping="5"/>
-      <geom name="stick" type="cylinder" size="{STICK_RADIUS} 0.045" rgba="0.15 0.15 0.15 1" mass="1"/>
+      <geom name="stick" type="cylinder" size="{stick_radius} 0.045" rgba="0.15 0.15 0.15 1" mass="1"/>
     </body>
     {''.join(bodies)}
   </worldbody>
@@ -102,7 +102,8 @@ class PusherEnv(gym.Env):
 
     def __init__(self, image_size: int = 64, views: int = 2, num_objects=(2, 3), max_steps: int = 80,
                  max_delta: float = 0.03, tolerance: float = 0.05, object_size: float = 0.035,
-                 terminate_on_success: bool = True, render_mode: Optional[str] = None):
+                 stick_radius: float = STICK_RADIUS, terminate_on_success: bool = True,
+                 render_mode: Optional[str] = None):
         if views not in (1, 2):
             raise ValueError(f"PusherEnv: views must be 1 or 2, got {views!r}")
         lo, hi = (num_objects, num_objects) if np.isscalar(num_objects) else tuple(num_objects)
@@ -117,11 +118,23 @@ class PusherEnv(gym.Env):
         self.num_objects = (int(lo), int(hi))
         self.max_steps, self.max_delta = int(max_steps), float(max_delta)
         self.tolerance, self.object_size = float(tolerance), float(object_size)
+        if not 0.005 <= self.object_size <= 0.1:
+            raise ValueError(f"PusherEnv: object_size (half side, m) must be in [0.005, 0.1], got {object_size!r}")
+        if not 0.005 <= float(stick_radius) <= 0.06:
+            raise ValueError(f"PusherEnv: stick_radius (m) must be in [0.005, 0.06], got {stick_radius!r}")
+        self.stick_radius = float(stick_radius)
+        # the stick stays clear of the walls whatever its radius (0.28 for the default radius)
+        self.stick_bound = min(STICK_BOUND, TABLE - self.stick_radius - 0.005)
+        # object spacing and stick start clearance (0.11 and 0.09 m for the default sizes)
+        self._spacing = max(0.11, 2.0 * np.sqrt(2.0) * self.object_size + 0.01)
+        self._stick_clearance = max(0.09, np.sqrt(2.0) * self.object_size + self.stick_radius + 0.025)
+        # objects start where the stick can get behind them (0.18 m for the default sizes)
+        self._layout = min(0.18, TABLE - np.sqrt(2.0) * self.object_size - 2.0 * self.stick_radius - 0.03)
         self.terminate_on_success = bool(terminate_on_success)
         self.render_mode = render_mode
         self.cameras = list(CAMERAS)[: self.views]
         self.mujoco = import_mujoco()
-        self.model = self.mujoco.MjModel.from_xml_string(_model_xml(self.image_size, self.object_size))
+        self.model = self.mujoco.MjModel.from_xml_string(_model_xml(self.image_size, self.object_size, self.stick_radius))
         self.data = self.mujoco.MjData(self.model)
         self._renderer = None
         self._n_sub = 25  # 0.05 s per control step
@@ -154,6 +167,10 @@ class PusherEnv(gym.Env):
         w, _, _, z = self.data.qpos[a + 3:a + 7]
         return float(2.0 * np.arctan2(z, w))
 
+    def geom_radius(self, name: str) -> float:
+        """The first size parameter of geom `name` (the radius of the stick; half side of a cube)."""
+        return float(self.model.geom_size[self.model.geom(name).id][0])
+
     @property
     def effector_xy(self) -> np.ndarray:
         return self.data.qpos[self._stick_qadr].copy()
@@ -177,10 +194,10 @@ class PusherEnv(gym.Env):
 
     def _sample_layout(self, rng, n: int):
         for _ in range(200):
-            xy = [rng.uniform(-0.18, 0.18, 2)]
+            xy = [rng.uniform(-self._layout, self._layout, 2)]
             while len(xy) < n:
-                p = rng.uniform(-0.18, 0.18, 2)
-                if min(np.linalg.norm(p - q) for q in xy) > 0.11:
+                p = rng.uniform(-self._layout, self._layout, 2)
+                if min(np.linalg.norm(p - q) for q in xy) > self._spacing:
                     xy.append(p)
                 elif rng.random() < 0.02:
                     break
@@ -245,7 +262,7 @@ class PusherEnv(gym.Env):
             self._set_object(k, xy[k], float(rng.uniform(-np.pi / 4, np.pi / 4)))
         for _ in range(100):
             stick = rng.uniform(-0.24, 0.24, 2)
-            if min(np.linalg.norm(stick - p) for p in xy) > 0.09:
+            if min(np.linalg.norm(stick - p) for p in xy) > self._stick_clearance:
                 break
         self.data.qpos[self._stick_qadr] = stick
         self.data.ctrl[:] = stick
@@ -292,7 +309,7 @@ class PusherEnv(gym.Env):
         if not self.task:
             raise RuntimeError("PusherEnv.step called before reset")
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
-        target = np.clip(self.effector_xy + a * self.max_delta, -STICK_BOUND, STICK_BOUND)
+        target = np.clip(self.effector_xy + a * self.max_delta, -self.stick_bound, self.stick_bound)
         self.data.ctrl[:] = target
         self.mujoco.mj_step(self.model, self.data, nstep=self._n_sub)
         self.steps += 1

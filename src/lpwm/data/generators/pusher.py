@@ -30,6 +30,8 @@ DEFAULTS = dict(
     noise=0.3,             # expert noise (std of the correlated noise, in action units)
     max_delta=0.03,        # metres per unit action per step
     tolerance=0.05,        # success radius around the goal region centre (m)
+    object_size=0.035,     # half side of the cubes / radius of the cylinders (m)
+    stick_radius=0.015,    # radius of the stick end-effector (m)
     keep_failures=True,    # keep episodes where the expert did not succeed in time
 )
 MAX_RETRIES = 20
@@ -105,7 +107,7 @@ def resolve_options(options: dict) -> dict:
     opts["num_objects_range"] = int_range(NAME, "num_objects", opts["num_objects"], 1, 3)
     if not float(opts["noise"]) >= 0:
         raise ValueError(f"{NAME}: option 'noise' must be >= 0, got {opts['noise']!r}")
-    for key in ("max_delta", "tolerance"):
+    for key in ("max_delta", "tolerance", "object_size", "stick_radius"):
         if not float(opts[key]) > 0:
             raise ValueError(f"{NAME}: option {key!r} must be > 0, got {opts[key]!r}")
     return opts
@@ -116,7 +118,7 @@ def generate(out_dir, episodes, frames, image_size=64, seed=0, split_fracs=(0.8,
     """Write a pusher dataset to `out_dir` (train/val/test); returns a summary dict.
 
     Options (defaults in `DEFAULTS`): views, num_objects, noise, max_delta, tolerance,
-    keep_failures.
+    object_size, stick_radius, keep_failures.
     """
     from lpwm.envs.pusher import PusherEnv
 
@@ -124,7 +126,8 @@ def generate(out_dir, episodes, frames, image_size=64, seed=0, split_fracs=(0.8,
     opts = resolve_options(options)
     env = PusherEnv(image_size=int(image_size), views=int(opts["views"]), num_objects=opts["num_objects_range"],
                     max_steps=int(frames) - 1, max_delta=float(opts["max_delta"]),
-                    tolerance=float(opts["tolerance"]))
+                    tolerance=float(opts["tolerance"]), object_size=float(opts["object_size"]),
+                    stick_radius=float(opts["stick_radius"]))
     meta = {"frames": int(frames), "image_size": int(image_size), "options": public_options(opts, DEFAULTS),
             "state_fields": STATE_FIELDS, "cameras": list(env.cameras), "action_space": "stick delta xy in [-1, 1]"}
     try:
