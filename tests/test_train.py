@@ -408,6 +408,58 @@ def test_transparency_warmup_holds_back_only_the_head_for_n_steps(tmp_path):
         make_trainer(tmp_path / "b", standin_config(transparency_warmup=2))  # the plain stand-in
 
 
+# ------------------------------------------------------------------ train.context_kl_warmup
+
+
+class _StandInRecordingLossCfg(StandInModel):
+    """The stand-in that records the context KL scale of every loss call."""
+
+    def __init__(self):
+        super().__init__()
+        self.scales: list[float] = []
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        self.scales.append(loss_cfg.ctx_kl_scale)
+        return super().compute_loss(batch, loss_cfg, warmup)
+
+
+def test_context_kl_warmup_ramps_the_scale_in_ten_stages(tmp_path):
+    model = _StandInRecordingLossCfg()
+    cfg = standin_config(steps=12, context_kl_warmup=10)
+    cfg.loss.ctx_kl_scale = 0.5
+    make_trainer(tmp_path / "a", cfg, model=model).fit()
+    assert model.scales == pytest.approx([0.5 * k / 10 for k in range(10)] + [0.5, 0.5])
+    assert cfg.loss.ctx_kl_scale == 0.5  # the run's config is not changed
+    with pytest.raises(ConfigError, match="context_kl_warmup must be >= 0"):
+        standin_config(context_kl_warmup=-1)
+
+
+def test_ctx_kl_scale_weights_only_the_context_kl():
+    """loss = 0.1 * nu * (... + beta_dyn * (kl_dyn + ctx_kl_scale * kl_ctx) + ...)."""
+    from dataclasses import replace
+
+    from lpwm.config import get_preset
+    from lpwm.types import Batch
+    from lpwm.world_model import build_model
+
+    cfg = get_preset("tiny")
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    size, window = cfg.model.particles.image_size, cfg.model.world.horizon + 1
+    batch = Batch(frames=torch.randint(0, 256, (2, window, 1, size, size, 3), dtype=torch.uint8))
+    losses = {}
+    for scale in (1.0, 0.0, 0.25):
+        torch.manual_seed(1)
+        with torch.no_grad():
+            loss, logs = model.compute_loss(batch, replace(cfg.loss, ctx_kl_scale=scale))
+        losses[scale] = (float(loss), float(logs["loss_kl_context"]))
+    kl_ctx = losses[1.0][1]
+    assert kl_ctx > 0 and all(v[1] == pytest.approx(kl_ctx) for v in losses.values())
+    per_unit = losses[1.0][0] - losses[0.0][0]  # the context KL's share of the loss at scale 1
+    assert per_unit > 0
+    assert losses[0.25][0] == pytest.approx(losses[0.0][0] + 0.25 * per_unit, rel=1e-5)
+
+
 def test_progress_bar_shows_the_time_left_under_a_time_limit(tmp_path):
     import time
 

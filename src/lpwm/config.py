@@ -162,6 +162,9 @@ class LossConfig:
     beta_obj: float = 0.08  # transparency regulariser (paper beta_reg)
     kl_balance: float = 0.01  # weight of the static feature KL (paper beta_f)
     beta_dyn_rec: float = 1.0
+    # multiplier of the context KL's weight (beta_dyn * ctx_kl_scale); 1.0 = the reference. Lower
+    # values let the latent actions carry more information (not in the paper or the reference)
+    ctx_kl_scale: float = 1.0
     n_static_frames: int = 1
     # "reference": (sum_m z_t)^2 ; "paper": sum_m z_t^2
     obj_reg: str = "reference"
@@ -210,11 +213,16 @@ class TrainConfig:
     # transparency head (zero-initialised) gets no update, so that every particle stays
     # half-transparent while the particles learn to render; 0 = off
     transparency_warmup: int = 0
+    # optimizer steps at the start of a run over which the context KL's weight rises linearly
+    # (in ten stages) from 0 to beta_dyn * ctx_kl_scale, against an early collapse of the latent
+    # actions onto the latent policy's prior; 0 = off
+    context_kl_warmup: int = 0
 
     def validate(self, prefix: str) -> None:
         _positive(self, prefix, ["steps", "grad_accum", "log_every", "ckpt_every"])
-        if self.transparency_warmup < 0:
-            raise ConfigError(f"{prefix}.transparency_warmup must be >= 0")
+        for name in ("transparency_warmup", "context_kl_warmup"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{prefix}.{name} must be >= 0")
         if self.lr <= 0:
             raise ConfigError(f"{prefix}.lr must be > 0")
 

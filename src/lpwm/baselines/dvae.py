@@ -313,7 +313,7 @@ def dvae_elbo(out: DVAEOutput, x: torch.Tensor, cfg: LossConfig, warmup: bool = 
                                      ctx.prior_mu[:, dl], ctx.prior_logvar[:, dl]), sl)
     scale = 0.1 if cfg.recon == "mse" else 0.01
     loss = scale * nu * (cfg.beta_rec * loss_rec + cfg.beta_kl * cfg.kl_balance * kl
-                         + cfg.beta_dyn * (kl_dyn + kl_ctx))
+                         + cfg.beta_dyn * (kl_dyn + cfg.ctx_kl_scale * kl_ctx))
     with torch.no_grad():
         logs = dict(loss=loss, loss_rec=loss_rec, kl=kl, kl_dyn=kl_dyn, loss_kl_context=kl_ctx,
                     psnr=-10 * torch.log10(((out.rec - x) ** 2).mean()))

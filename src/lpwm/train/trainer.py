@@ -28,7 +28,7 @@ import random
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -196,6 +196,7 @@ class Trainer:
 
         self._ddp: DistributedDataParallel | None = None
         forward: nn.Module = _LossModule(self.model, self.cfg.loss)
+        self._loss_module = forward
         if self.info.distributed:
             self._ddp = DistributedDataParallel(
                 forward, device_ids=[self.device.index] if self._cuda else None,
@@ -368,6 +369,7 @@ class Trainer:
     def _train_step(self, warmup: bool) -> tuple[torch.Tensor, dict[str, Any]]:
         """One optimizer step over `grad_accum` micro-batches; returns the mean loss and logs."""
         accum = self.cfg.train.grad_accum
+        self._loss_module.loss_cfg = self._loss_cfg_at(self.step)
         self.optimizer.zero_grad(set_to_none=True)
         losses, logs_sum = [], {}
         for i in range(accum):
@@ -391,6 +393,15 @@ class Trainer:
         self.optimizer.step()
         mean = losses[0] if accum == 1 else torch.stack(losses).mean()
         return mean, {k: v / accum for k, v in logs_sum.items()}
+
+    def _loss_cfg_at(self, step: int) -> LossConfig:
+        """The loss config of optimizer step `step` (0-based): during `train.context_kl_warmup`
+        the context KL's scale rises in ten equal stages (few distinct values, for compile)."""
+        warm, base = self.cfg.train.context_kl_warmup, self.cfg.loss
+        if step >= warm:
+            return base
+        stage = math.floor(10 * step / warm) / 10
+        return replace(base, ctx_kl_scale=base.ctx_kl_scale * stage)
 
     def _reset_window(self) -> None:
         self._win_losses: list[torch.Tensor] = []
