@@ -93,7 +93,7 @@ def test_large_objects_are_drawn_larger_and_still_solvable(env):
         drawn = [(object_pixels(big.reset(seed=s)[0][0]), object_pixels(small.reset(seed=s)[0][0])) for s in range(4)]
         assert all(b > 1.8 * s for b, s in drawn), drawn
         u = big.unwrapped
-        assert u.stick_bound < 0.28 and u.geom_radius("stick") == pytest.approx(0.03)
+        assert u.stick_bound < 0.28 and u.model.geom_size[u.model.geom("stick").id][0] == pytest.approx(0.03)
         for s in range(8):
             big.reset(seed=s)
             assert np.abs(u.object_xy()).max() <= u._layout + 1e-9

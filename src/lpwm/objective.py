@@ -147,8 +147,8 @@ def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bo
         logs.update(loss_kl_kp_dyn=kp_d, loss_kl_scale_dyn=sc_d, loss_kl_depth_dyn=de_d,
                     loss_kl_feat_dyn=fe_d, loss_kl_obj_on_dyn=ob_d, loss_kl_score_dyn=x.new_zeros(()))
     scale = 0.1 if cfg.recon == "mse" else 0.01
-    loss = scale * nu * (cfg.beta_rec * loss_rec + cfg.beta_kl * kl + cfg.beta_dyn * (kl_dyn + cfg.ctx_kl_scale * kl_ctx)
-                         + cfg.beta_obj * obj_reg)
+    loss = scale * nu * (cfg.beta_rec * loss_rec + cfg.beta_kl * kl
+                         + cfg.beta_dyn * (kl_dyn + cfg.ctx_kl_scale * kl_ctx) + cfg.beta_obj * obj_reg)
     with torch.no_grad():
         mse = ((rec - x) ** 2).mean()
         logs.update(loss=loss, psnr=-10 * torch.log10(mse), kl=kl, kl_dyn=kl_dyn, loss_rec=loss_rec,

@@ -167,10 +167,6 @@ class PusherEnv(gym.Env):
         w, _, _, z = self.data.qpos[a + 3:a + 7]
         return float(2.0 * np.arctan2(z, w))
 
-    def geom_radius(self, name: str) -> float:
-        """The first size parameter of geom `name` (the radius of the stick; half side of a cube)."""
-        return float(self.model.geom_size[self.model.geom(name).id][0])
-
     @property
     def effector_xy(self) -> np.ndarray:
         return self.data.qpos[self._stick_qadr].copy()
