@@ -104,6 +104,41 @@ def test_large_objects_are_drawn_larger_and_still_solvable(env):
         small.close()
 
 
+def test_goal_stick_behind_looks_like_the_end_of_a_push(env):
+    """goal_stick="behind": the goal image draws the stick where a push ends, so it is closer to
+    the last frame of a solved episode than the default goal image (stick at its start); the
+    observations and the stick itself are unchanged."""
+    from lpwm.envs import make_env
+    from lpwm.envs.expert import clean_action
+
+    kw = dict(image_size=32, views=1, num_objects=1, object_size=0.055, stick_radius=0.03)
+    start, behind = make_env("pusher", **kw), make_env("pusher", goal_stick="behind", **kw)
+    try:
+        closer = []
+        for seed in range(6):
+            obs_s, info_s = start.reset(seed=seed)
+            obs_b, info_b = behind.reset(seed=seed)
+            np.testing.assert_array_equal(obs_s, obs_b)
+            u = behind.unwrapped
+            np.testing.assert_allclose(u.effector_xy, start.unwrapped.effector_xy)
+            push = u.goal_xy - u.object_xy(0)
+            rel = u.goal_stick_xy() - u.goal_xy
+            assert float(rel @ push) < 0  # behind the object, seen from the push direction
+            assert np.linalg.norm(rel) == pytest.approx(u.object_size + u.stick_radius + 0.002, abs=1e-6)
+            for _ in range(u.max_steps):
+                _, _, done, _, info = behind.step(clean_action(u).astype(np.float32))
+                if done:
+                    break
+            if not info["success"]:
+                continue
+            last = behind.unwrapped._observe().astype(float)
+            closer.append(((info_b["goal_image"] - last) ** 2).mean() < ((info_s["goal_image"] - last) ** 2).mean())
+        assert len(closer) >= 4 and sum(closer) >= len(closer) - 1, closer
+    finally:
+        start.close()
+        behind.close()
+
+
 def test_bad_arguments():
     if importlib.util.find_spec("gymnasium") is None or importlib.util.find_spec("mujoco") is None:
         pytest.skip("needs gymnasium and mujoco")
@@ -115,6 +150,8 @@ def test_bad_arguments():
         make_env("pusher", stick_radius=0.2)
     with pytest.raises(ValueError, match="object_size"):
         make_env("pusher", object_size=0.0)
+    with pytest.raises(ValueError, match="goal_stick"):
+        make_env("pusher", goal_stick="left")
     if importlib.util.find_spec("ogbench") is not None:
         with pytest.raises(ValueError, match="unknown environment"):
             make_env("no-such-env")

@@ -8,7 +8,9 @@ Task (sampled by `reset`): move object k into region r of the table, where the r
 centre, the four sides and the four corners as seen from the front camera (x to the right,
 y away from the camera): left, right, top, bottom, top left, ... The goal configuration is the
 current one with object k moved to the region centre; `reset` renders it into a goal image
-(``info["goal_image"]``, the stick at its start position) and states it as a templated
+(``info["goal_image"]``; the stick at its start position, or with ``goal_stick="behind"``
+touching the object from behind, where a push ends: hindsight goals, the last frames of expert
+episodes, look like that) and states it as a templated
 instruction ("push the red cube to the left"). ``info["success"]`` is True when object k's
 centre is within ``tolerance`` (default 0.05 m) of the region centre; the episode then
 terminates (``terminate_on_success``) and otherwise is truncated after ``max_steps`` steps.
@@ -37,6 +39,7 @@ SHAPES = ("cube", "cylinder")
 REGIONS = {"center": (0.0, 0.0), "left": (-0.17, 0.0), "right": (0.17, 0.0), "top": (0.0, 0.17),
            "bottom": (0.0, -0.17), "top left": (-0.16, 0.16), "top right": (0.16, 0.16),
            "bottom left": (-0.16, -0.16), "bottom right": (0.16, -0.16)}
+GOAL_STICK = ("start", "behind")  # where the goal image draws the stick (PusherEnv docstring)
 TEMPLATES = ("push the {obj} to {where}", "move the {obj} to {where}", "slide the {obj} to {where}")
 CAMERAS = {"front": ((0.0, -0.5, 0.64), (0.0, 0.01, 0.0)), "side": ((0.6, -0.2, 0.56), (0.03, 0.0, 0.0))}
 TABLE = 0.3          # the table top is [-TABLE, TABLE]^2
@@ -103,7 +106,7 @@ class PusherEnv(gym.Env):
     def __init__(self, image_size: int = 64, views: int = 2, num_objects=(2, 3), max_steps: int = 80,
                  max_delta: float = 0.03, tolerance: float = 0.05, object_size: float = 0.035,
                  stick_radius: float = STICK_RADIUS, terminate_on_success: bool = True,
-                 render_mode: Optional[str] = None):
+                 goal_stick: str = "start", render_mode: Optional[str] = None):
         if views not in (1, 2):
             raise ValueError(f"PusherEnv: views must be 1 or 2, got {views!r}")
         lo, hi = (num_objects, num_objects) if np.isscalar(num_objects) else tuple(num_objects)
@@ -131,6 +134,9 @@ class PusherEnv(gym.Env):
         # objects start where the stick can get behind them (0.18 m for the default sizes)
         self._layout = min(0.18, TABLE - np.sqrt(2.0) * self.object_size - 2.0 * self.stick_radius - 0.03)
         self.terminate_on_success = bool(terminate_on_success)
+        if goal_stick not in GOAL_STICK:
+            raise ValueError(f"PusherEnv: goal_stick must be one of {', '.join(GOAL_STICK)}, got {goal_stick!r}")
+        self.goal_stick = goal_stick
         self.render_mode = render_mode
         self.cameras = list(CAMERAS)[: self.views]
         self.mujoco = import_mujoco()
@@ -277,10 +283,26 @@ class PusherEnv(gym.Env):
         info["goal_image"] = self.goal_image
         return obs, info
 
+    def goal_stick_xy(self) -> np.ndarray:
+        """Where the goal image draws the stick: its start position ("start"), or touching the
+        target object at the goal from behind along the start-to-goal line, where a straight
+        push ends ("behind"; kept inside the stick's bound)."""
+        stick = self.effector_xy
+        if self.goal_stick == "start":
+            return stick
+        to_goal = self.goal_xy - self.object_xy(self.task["object"])
+        dist = float(np.linalg.norm(to_goal))
+        if dist < 1e-6:
+            return stick
+        behind = self.goal_xy - to_goal / dist * (self.object_size + self.stick_radius + 0.002)
+        return np.clip(behind, -self.stick_bound, self.stick_bound)
+
     def _render_goal(self) -> np.ndarray:
-        """uint8 [V, H, W, 3]: the scene with the target object at the goal (stick where it is)."""
+        """uint8 [V, H, W, 3]: the scene with the target object at the goal and the stick at
+        `goal_stick_xy`."""
         qpos, qvel = self.data.qpos.copy(), self.data.qvel.copy()
         k = self.task["object"]
+        self.data.qpos[self._stick_qadr] = self.goal_stick_xy()
         self._set_object(k, self.goal_xy, self.object_yaw(k))
         self.mujoco.mj_forward(self.model, self.data)
         img = self._observe()
