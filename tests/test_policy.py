@@ -145,10 +145,27 @@ def test_latent_action_pairs_and_train_mapping(dataset, tmp_path):
     assert r.steps == 6 and r.val_loss is not None and len(r.history) == 2
     w2, net, meta = load_lpwm_policy(out)
     assert meta["kind"] == "lpwm" and meta["train"]["step"] == 6 and meta["mapping"]["n_tokens"] == 17
+    # offline reference points of the validation loss: the constant action and the latent policy
+    assert set(r.extra) == {"val_const_loss", "val_policy_loss"}
+    for k, v in r.extra.items():
+        assert meta["train"][k] == pytest.approx(v) and np.isfinite(v) and v > 0
     for k, v in world.state_dict().items():
         torch.testing.assert_close(w2.state_dict()[k], v)
     with pytest.raises(PolicyError, match="already holds a policy"):
         train_mapping(world, cfg, dataset, out, steps=1, progress=False)
+
+
+def test_policy_latent_pairs_are_the_priors_of_the_same_transitions(dataset):
+    """latents="policy": the same transitions and actions as the inverse pairs, with the latent
+    policy's means, which do not see the frame the transition leads to."""
+    world, _ = micro_world()
+    inv = latent_action_pairs(world, dataset, "val", progress=False)
+    pol = latent_action_pairs(world, dataset, "val", progress=False, latents="policy")
+    assert pol["z"].shape == inv["z"].shape
+    torch.testing.assert_close(pol["actions"], inv["actions"])
+    assert not torch.allclose(pol["z"], inv["z"])
+    with pytest.raises(ValueError, match="latents"):
+        latent_action_pairs(world, dataset, "val", progress=False, latents="prior")
 
 
 def test_latent_action_pair_count(dataset):

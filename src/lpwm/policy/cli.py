@@ -149,6 +149,9 @@ def run_train(args) -> int:
                       overwrite=args.overwrite,
                       world_source={"checkpoint": str(Path(path).resolve())})
     val = f", val {r.val_loss:.4f}" if r.val_loss is not None else ""
+    if "val_policy_loss" in r.extra:
+        val += (f" (best constant action {r.extra['val_const_loss']:.4f}; on the latent policy's "
+                f"means {r.extra['val_policy_loss']:.4f})")
     print(f"mapping network: {r.steps} steps, train {args.loss} {r.train_loss:.4f}{val}; policy in {args.out}")
     return 0
 

@@ -52,6 +52,7 @@ class FitResult:
     val_loss: Optional[float]
     elapsed_s: float
     history: list = field(default_factory=list)  # [{"step", "train_loss", "val_loss"}]
+    extra: dict = field(default_factory=dict)  # further metrics of the caller (train_mapping)
 
 
 def fit(step_fn: Callable[[int], float], steps: int, *, save_fn: Callable[[int, dict], None],

@@ -197,14 +197,19 @@ def inverse_latent_actions(model, states: dict[str, torch.Tensor],
 @torch.no_grad()
 def latent_action_pairs(model, data_dir, split: str = "train", window_stride: int = 1,
                         batch_windows: int = 64, device="cpu", progress: bool = True,
-                        max_gb: float = 4.0) -> dict[str, torch.Tensor]:
+                        max_gb: float = 4.0, latents: str = "inverse") -> dict[str, torch.Tensor]:
     """(latent action, action) pairs of a split, from the frozen LPWM.
 
     Each episode is encoded once (posterior means); the context module then runs on every
     window of T+1 frames (offsets 0, s, 2s, ... with s = `window_stride`) with the episode's
     goal, and each transition t -> t+1 of a window whose frame t+1 is real gives one pair.
+    latents: "inverse" (the inverse head's means, what the mapping network learns from) or
+    "policy" (the latent policy's means p(z_c^t | z^<=t, goal), which see frames <= t only:
+    how well the mapping decodes them measures the controller's proposals offline).
     Returns {"z": float [S, V*(M+1), d_c], "actions": float [S, A]} on the CPU.
     """
+    if latents not in ("inverse", "policy"):
+        raise ValueError(f"latents={latents!r}: expected 'inverse' or 'policy'")
     from lpwm.data.dataset import EpisodeDataset
     from lpwm.data.format import split_info
 
@@ -246,7 +251,11 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
             offs = offsets[s:s + batch_windows]
             win = {k: torch.stack([v[:, o:o + W] for o in offs]).flatten(0, 1) for k, v in states.items()}
             g = gp.repeat(len(offs), 1, 1, 1) if gp is not None else None
-            z = view_major(inverse_latent_actions(model, win, g), V).cpu()  # [n, W-1, N, d_c]
+            if latents == "inverse":
+                z = inverse_latent_actions(model, win, g)
+            else:  # the prior at frame t is the latent action of t -> t+1
+                z = model.context(*(win[k] for k in STATE_KEYS), goal_proj=g).prior_mu[:, :-1]
+            z = view_major(z, V).cpu()  # [n, W-1, N, d_c]
             a = torch.stack([actions[o:o + W - 1] for o in offs])
             m = torch.stack([valid[o + 1:o + W] for o in offs])
             zs.append(z[m])
@@ -287,6 +296,10 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
                                       progress=progress)
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
+    val_policy = None
+    if val is not None:
+        val_policy = latent_action_pairs(world, data_dir, val_split, window_stride, device=dev,
+                                         progress=progress, latents="policy")
     n_tok, d_c = train["z"].shape[1:]
     cfg = MappingConfig(context_dim=int(d_c), n_tokens=int(n_tok),
                         action_dim=int(train["actions"].shape[1]))
@@ -302,15 +315,22 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
         return optimizer_step(opt, action_loss(net(z_train[idx][:, None])[:, 0], a_train[idx], kind=loss))
 
     @torch.no_grad()
-    def val_fn() -> Optional[float]:
-        if val is None:
-            return None
+    def loss_on(pairs: dict) -> float:
         net.eval()
         total = 0.0
-        for s in range(0, len(val["z"]), 4096):
-            z, a = val["z"][s:s + 4096].to(dev), val["actions"][s:s + 4096].to(dev)
+        for s in range(0, len(pairs["z"]), 4096):
+            z, a = pairs["z"][s:s + 4096].to(dev), pairs["actions"][s:s + 4096].to(dev)
             total += action_loss(net(z[:, None])[:, 0], a, kind=loss).item() * len(z)
-        return total / len(val["z"])
+        return total / len(pairs["z"])
+
+    def val_fn() -> Optional[float]:
+        return None if val is None else loss_on(val)
+
+    # reference points for the validation loss: the best constant action (the per-dimension
+    # median for L1, the mean for MSE) and the mapping applied to the latent policy's means
+    const = a_train.median(0).values if loss == "l1" else a_train.mean(0)
+    val_const = (None if val is None else
+                 action_loss(const.expand_as(val["actions"]), val["actions"].to(dev), kind=loss).item())
 
     p = world_cfg.model.particles
     meta = {
@@ -324,12 +344,18 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
                   "loss": loss, "seed": seed},
     }
 
-    def save_fn(step: int, record: dict) -> None:
-        save_policy(out, "lpwm", {"mapping": net.state_dict(), "world": world.state_dict()},
-                    dict(meta, train=record))
+    extra: dict = {}
 
-    return fit(step_fn, steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=ckpt_every,
-               progress=progress, desc="mapping")
+    def save_fn(step: int, record: dict) -> None:
+        if val is not None:
+            extra.update(val_const_loss=val_const, val_policy_loss=loss_on(val_policy))
+        save_policy(out, "lpwm", {"mapping": net.state_dict(), "world": world.state_dict()},
+                    dict(meta, train={**record, **extra}))
+
+    result = fit(step_fn, steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=ckpt_every,
+                 progress=progress, desc="mapping")
+    result.extra = dict(extra)
+    return result
 
 
 def load_lpwm_policy(folder, device="cpu"):
