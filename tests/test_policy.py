@@ -274,6 +274,12 @@ def test_random_baseline_eval_writes_json(tmp_path):
         assert t["episodes"] == 4 and 0.0 <= t["success_rate"] <= 1.0 and set(t["per_seed"]) == {"0", "1"}
     assert rep["overall"]["episodes"] == 8 and len(rep["records"]) == 8
     assert len({r["env_seed"] for r in rep["records"]}) == 8
+    for name, t in rep["tasks"].items():  # the mean final distance of the task's episodes
+        d = [r["final_distance"] for r in rep["records"] if r["task"] == name]
+        assert t["mean_final_distance"] == pytest.approx(float(np.mean(d))) and min(d) > 0
+    from lpwm.policy.evaluate import format_report
+
+    assert f"final distance {rep['overall']['mean_final_distance']:.3f} m" in format_report(rep)
 
 
 @needs_sim

@@ -209,13 +209,17 @@ def evaluate(policy, env_name: str, episodes: int, seeds: Sequence[int] = (0,),
 def summarize(records: list[dict], env_name: str, episodes: int, seeds: list, policy,
               describe: Optional[dict], max_steps, env_kwargs: dict, elapsed: float) -> dict:
     """The report: per task the success rate over all its episodes, its standard deviation over
-    seeds and the per-seed rates; the same over all tasks ("overall"); every episode."""
+    seeds and the per-seed rates, the mean episode length and (pusher) the mean final distance of
+    the object to its goal; the same over all tasks ("overall"); every episode."""
     def stats(rows: list[dict]) -> dict:
         per_seed = {str(s): float(np.mean([r["success"] for r in rows if r["seed"] == s])) for s in seeds}
-        return {"success_rate": float(np.mean([r["success"] for r in rows])),
-                "std_over_seeds": float(np.std(list(per_seed.values()))),
-                "per_seed": per_seed, "episodes": len(rows),
-                "mean_steps": float(np.mean([r["steps"] for r in rows]))}
+        out = {"success_rate": float(np.mean([r["success"] for r in rows])),
+               "std_over_seeds": float(np.std(list(per_seed.values()))),
+               "per_seed": per_seed, "episodes": len(rows),
+               "mean_steps": float(np.mean([r["steps"] for r in rows]))}
+        if rows and all("final_distance" in r for r in rows):  # the pusher: object to goal, m
+            out["mean_final_distance"] = float(np.mean([r["final_distance"] for r in rows]))
+        return out
 
     names = list(dict.fromkeys(r["task"] for r in records))
     return {
@@ -244,7 +248,9 @@ def format_report(report: dict) -> str:
     lines = [f"{report['env']}: {report['policy'].get('kind')} policy, {n} episodes per task x "
              f"{len(report['seeds'])} seed(s) {report['seeds']}"]
     for name, t in list(report["tasks"].items()) + [("overall", report["overall"])]:
+        dist = (f", final distance {t['mean_final_distance']:.3f} m"
+                if "mean_final_distance" in t else "")
         lines.append(f"  {name:24s} success {100 * t['success_rate']:5.1f}% "
                      f"(+- {100 * t['std_over_seeds']:.1f} over seeds, {t['episodes']} episodes, "
-                     f"{t['mean_steps']:.0f} steps on average)")
+                     f"{t['mean_steps']:.0f} steps on average{dist})")
     return "\n".join(lines)
