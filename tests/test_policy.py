@@ -164,6 +164,9 @@ def test_policy_latent_pairs_are_the_priors_of_the_same_transitions(dataset):
     assert pol["z"].shape == inv["z"].shape
     torch.testing.assert_close(pol["actions"], inv["actions"])
     assert not torch.allclose(pol["z"], inv["z"])
+    both = latent_action_pairs(world, dataset, "val", progress=False, latents="both")
+    torch.testing.assert_close(both["z"], inv["z"])
+    torch.testing.assert_close(both["z_policy"], pol["z"])
     with pytest.raises(ValueError, match="latents"):
         latent_action_pairs(world, dataset, "val", progress=False, latents="prior")
 

@@ -203,13 +203,14 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     Each episode is encoded once (posterior means); the context module then runs on every
     window of T+1 frames (offsets 0, s, 2s, ... with s = `window_stride`) with the episode's
     goal, and each transition t -> t+1 of a window whose frame t+1 is real gives one pair.
-    latents: "inverse" (the inverse head's means, what the mapping network learns from) or
+    latents: "inverse" (the inverse head's means, what the mapping network learns from),
     "policy" (the latent policy's means p(z_c^t | z^<=t, goal), which see frames <= t only:
-    how well the mapping decodes them measures the controller's proposals offline).
+    how well the mapping decodes them measures the controller's proposals offline), or "both"
+    (the inverse latents as "z" and the policy's as "z_policy", from the same pass).
     Returns {"z": float [S, V*(M+1), d_c], "actions": float [S, A]} on the CPU.
     """
-    if latents not in ("inverse", "policy"):
-        raise ValueError(f"latents={latents!r}: expected 'inverse' or 'policy'")
+    if latents not in ("inverse", "policy", "both"):
+        raise ValueError(f"latents={latents!r}: expected 'inverse', 'policy' or 'both'")
     from lpwm.data.dataset import EpisodeDataset
     from lpwm.data.format import split_info
 
@@ -235,7 +236,7 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     if est_gb > max_gb:
         raise ValueError(f"about {est_gb:.1f} GB of latent actions for split {split!r} (more than "
                          f"{max_gb} GB); raise --window-stride")
-    zs, acts = [], []
+    zs, zps, acts = [], [], []
     for e in tqdm(range(len(episodes)), desc=f"latent actions ({split})", disable=not progress,
                   dynamic_ncols=True):
         item = episodes[e]
@@ -251,18 +252,23 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
             offs = offsets[s:s + batch_windows]
             win = {k: torch.stack([v[:, o:o + W] for o in offs]).flatten(0, 1) for k, v in states.items()}
             g = gp.repeat(len(offs), 1, 1, 1) if gp is not None else None
-            if latents == "inverse":
-                z = inverse_latent_actions(model, win, g)
-            else:  # the prior at frame t is the latent action of t -> t+1
-                z = model.context(*(win[k] for k in STATE_KEYS), goal_proj=g).prior_mu[:, :-1]
-            z = view_major(z, V).cpu()  # [n, W-1, N, d_c]
-            a = torch.stack([actions[o:o + W - 1] for o in offs])
+            # W <= T+1: one causal pass gives both heads (as in `inverse_latent_actions`); the
+            # posterior at frame t+1 and the prior at frame t are the latent action of t -> t+1
+            c = model.context(*(win[k] for k in STATE_KEYS), goal_proj=g)
             m = torch.stack([valid[o + 1:o + W] for o in offs])
-            zs.append(z[m])
-            acts.append(a[m])
-    if not zs:
+            if latents != "policy":
+                zs.append(view_major(c.post_mu[:, 1:], V).cpu()[m])  # [n, W-1, N, d_c] -> [s, N, d_c]
+            if latents != "inverse":
+                zps.append(view_major(c.prior_mu[:, :-1], V).cpu()[m])
+            acts.append(torch.stack([actions[o:o + W - 1] for o in offs])[m])
+    if not acts:
         raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")
-    return {"z": torch.cat(zs), "actions": torch.cat(acts)}
+    if latents == "policy":
+        return {"z": torch.cat(zps), "actions": torch.cat(acts)}
+    out = {"z": torch.cat(zs), "actions": torch.cat(acts)}
+    if latents == "both":
+        out["z_policy"] = torch.cat(zps)
+    return out
 
 
 # ------------------------------------------------------------------------------ training
@@ -293,13 +299,9 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     if val_split:
         try:
             val = latent_action_pairs(world, data_dir, val_split, window_stride, device=dev,
-                                      progress=progress)
+                                      progress=progress, latents="both")
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
-    val_policy = None
-    if val is not None:
-        val_policy = latent_action_pairs(world, data_dir, val_split, window_stride, device=dev,
-                                         progress=progress, latents="policy")
     n_tok, d_c = train["z"].shape[1:]
     cfg = MappingConfig(context_dim=int(d_c), n_tokens=int(n_tok),
                         action_dim=int(train["actions"].shape[1]))
@@ -348,7 +350,8 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
 
     def save_fn(step: int, record: dict) -> None:
         if val is not None:
-            extra.update(val_const_loss=val_const, val_policy_loss=loss_on(val_policy))
+            extra.update(val_const_loss=val_const,
+                         val_policy_loss=loss_on({"z": val["z_policy"], "actions": val["actions"]}))
         save_policy(out, "lpwm", {"mapping": net.state_dict(), "world": world.state_dict()},
                     dict(meta, train={**record, **extra}))
 
