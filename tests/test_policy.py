@@ -19,7 +19,7 @@ from lpwm.policy.controller import ControllerConfig, LPWMController, particle_go
 from lpwm.policy.gcbc import GCBCPolicy, train_gcbc
 from lpwm.policy.mapping import (MappingConfig, MappingNetwork, check_world_model, encode_states,
                                  images_of, inverse_latent_actions, latent_action_pairs,
-                                 load_lpwm_policy, train_mapping)
+                                 load_lpwm_policy, particle_changes, train_mapping)
 from lpwm.policy.store import PolicyError, load_policy, save_policy
 from lpwm.world_model import build_model
 
@@ -171,6 +171,42 @@ def test_policy_latent_pairs_are_the_priors_of_the_same_transitions(dataset):
         latent_action_pairs(world, dataset, "val", progress=False, latents="prior")
 
 
+def test_particle_changes_follow_the_pairs(dataset):
+    """particles=True: per pair, each particle's (position, change, transparency at t and t+1)
+    from the encoder, for the same transitions; the latent pairs are unchanged."""
+    world, _ = micro_world()
+    plain = latent_action_pairs(world, dataset, "val", progress=False, latents="both")
+    pairs = latent_action_pairs(world, dataset, "val", progress=False, latents="both", particles=True)
+    for k in ("z", "z_policy", "actions"):
+        torch.testing.assert_close(pairs[k], plain[k])
+    assert pairs["particles"].shape == (len(plain["z"]), 16, 6)
+    # the val episode's first window starts at frame 0: its pairs are the transitions 0->1, 1->2, 2->3
+    from lpwm.data.dataset import EpisodeDataset
+
+    item = EpisodeDataset(dataset, "val")[0]
+    st = encode_states(world, images_of(item["frames"][None], "cpu"))
+    want = particle_changes(st["z_pos"][:, :4], st["z_transp"][:, :4])[0]  # [3, M, 6]
+    torch.testing.assert_close(pairs["particles"][:3], want)
+    torch.testing.assert_close(want[1, :, 2:4], st["z_pos"][0, 2] - st["z_pos"][0, 1])
+
+
+def test_particle_probe_reports_without_changing_the_mapping(dataset, tmp_path):
+    world, cfg = micro_world()
+    kw = dict(steps=4, batch_size=8, ckpt_every=4, mapping={"dim": 32, "heads": 2}, progress=False)
+    r0 = train_mapping(world, cfg, dataset, tmp_path / "a", **kw)
+    r1 = train_mapping(world, cfg, dataset, tmp_path / "b", probe_particles=True, **kw)
+    assert "val_particle_loss" not in r0.extra
+    v = r1.extra["val_particle_loss"]
+    assert np.isfinite(v) and v > 0
+    _, net0, _ = load_lpwm_policy(tmp_path / "a")
+    _, net1, meta = load_lpwm_policy(tmp_path / "b")
+    assert meta["train"]["val_particle_loss"] == pytest.approx(v) and meta["data"]["probe_particles"]
+    for k, t in net0.state_dict().items():  # the probe draws from its own RNG stream
+        torch.testing.assert_close(net1.state_dict()[k], t)
+    with pytest.raises(ValueError, match="validation split"):
+        train_mapping(world, cfg, dataset, tmp_path / "c", probe_particles=True, val_split=None, **kw)
+
+
 def test_latent_action_pair_count(dataset):
     world, _ = micro_world()
     pairs = latent_action_pairs(world, dataset, "train", progress=False)
@@ -286,7 +322,7 @@ def test_random_baseline_eval_writes_json(tmp_path):
 
 
 @needs_sim
-def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path):
+def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path, capsys):
     from lpwm.train.checkpoint import CheckpointManager
 
     world, cfg = micro_world()
@@ -295,7 +331,10 @@ def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path):
     pol = tmp_path / "pol"
     assert lpwm_main(["policy", "train", str(tmp_path / "run"), "--data", str(dataset), "--out", str(pol),
                       "--steps", "2", "--batch-size", "4", "--dim", "32", "--heads", "2",
-                      "--no-progress"]) == 0
+                      "--no-progress", "--probe-particles"]) == 0
+    said = capsys.readouterr().out
+    probe = json.loads((pol / "policy.json").read_text())["train"]["val_particle_loss"]
+    assert f"particle probe {probe:.4f}" in said and "best constant action" in said
     out = tmp_path / "eval.json"
     assert lpwm_main(["policy", "eval", str(pol), "--env", "pusher", "--episodes", "1", "--max-steps", "2",
                       "--env-opt", "num_objects=1", "--no-progress", "--out", str(out)]) == 0

@@ -69,6 +69,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="no learned per-particle-index embedding (plain attention pooling)")
     t.add_argument("--window-stride", type=int, default=1, metavar="S",
                    help="use every S-th window offset when computing latent actions")
+    t.add_argument("--probe-particles", action="store_true",
+                   help="also train the same network on the encoder's particle changes and report "
+                        "its val loss (val_particle_loss): what the particles show of the action")
     t.set_defaults(func=run_train)
 
     g = sub.add_parser("train-gcbc", help="train the goal-conditioned behaviour-cloning baseline")
@@ -147,11 +150,14 @@ def run_train(args) -> int:
                       window_stride=args.window_stride, seed=args.seed, device=args.device,
                       ckpt_every=args.ckpt_every, progress=not args.no_progress,
                       overwrite=args.overwrite,
-                      world_source={"checkpoint": str(Path(path).resolve())})
+                      world_source={"checkpoint": str(Path(path).resolve())},
+                      probe_particles=args.probe_particles)
     val = f", val {r.val_loss:.4f}" if r.val_loss is not None else ""
     if "val_policy_loss" in r.extra:
         val += (f" (best constant action {r.extra['val_const_loss']:.4f}; on the latent policy's "
-                f"means {r.extra['val_policy_loss']:.4f})")
+                f"means {r.extra['val_policy_loss']:.4f}"
+                + (f"; particle probe {r.extra['val_particle_loss']:.4f}" if "val_particle_loss" in r.extra
+                   else "") + ")")
     print(f"mapping network: {r.steps} steps, train {args.loss} {r.train_loss:.4f}{val}; policy in {args.out}")
     return 0
 

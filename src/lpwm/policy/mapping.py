@@ -197,7 +197,8 @@ def inverse_latent_actions(model, states: dict[str, torch.Tensor],
 @torch.no_grad()
 def latent_action_pairs(model, data_dir, split: str = "train", window_stride: int = 1,
                         batch_windows: int = 64, device="cpu", progress: bool = True,
-                        max_gb: float = 4.0, latents: str = "inverse") -> dict[str, torch.Tensor]:
+                        max_gb: float = 4.0, latents: str = "inverse",
+                        particles: bool = False) -> dict[str, torch.Tensor]:
     """(latent action, action) pairs of a split, from the frozen LPWM.
 
     Each episode is encoded once (posterior means); the context module then runs on every
@@ -207,6 +208,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     "policy" (the latent policy's means p(z_c^t | z^<=t, goal), which see frames <= t only:
     how well the mapping decodes them measures the controller's proposals offline), or "both"
     (the inverse latents as "z" and the policy's as "z_policy", from the same pass).
+    particles: also return "particles" float [S, V*M, 6], the encoder's view of each pair's
+    transition per particle (`particle_changes`), for the particle probe of `train_mapping`.
     Returns {"z": float [S, V*(M+1), d_c], "actions": float [S, A]} on the CPU.
     """
     if latents not in ("inverse", "policy", "both"):
@@ -236,7 +239,7 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     if est_gb > max_gb:
         raise ValueError(f"about {est_gb:.1f} GB of latent actions for split {split!r} (more than "
                          f"{max_gb} GB); raise --window-stride")
-    zs, zps, acts = [], [], []
+    zs, zps, parts, acts = [], [], [], []
     for e in tqdm(range(len(episodes)), desc=f"latent actions ({split})", disable=not progress,
                   dynamic_ncols=True):
         item = episodes[e]
@@ -260,15 +263,27 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
                 zs.append(view_major(c.post_mu[:, 1:], V).cpu()[m])  # [n, W-1, N, d_c] -> [s, N, d_c]
             if latents != "inverse":
                 zps.append(view_major(c.prior_mu[:, :-1], V).cpu()[m])
+            if particles:
+                parts.append(view_major(particle_changes(win["z_pos"], win["z_transp"]), V).cpu()[m])
             acts.append(torch.stack([actions[o:o + W - 1] for o in offs])[m])
     if not acts:
         raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")
     if latents == "policy":
-        return {"z": torch.cat(zps), "actions": torch.cat(acts)}
-    out = {"z": torch.cat(zs), "actions": torch.cat(acts)}
-    if latents == "both":
-        out["z_policy"] = torch.cat(zps)
+        out = {"z": torch.cat(zps), "actions": torch.cat(acts)}
+    else:
+        out = {"z": torch.cat(zs), "actions": torch.cat(acts)}
+        if latents == "both":
+            out["z_policy"] = torch.cat(zps)
+    if particles:
+        out["particles"] = torch.cat(parts)
     return out
+
+
+def particle_changes(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
+    """What the particle encoder shows of each transition, per particle: pos [B, F, M, 2] and
+    transp [B, F, M, 1] (posterior means) -> [B, F-1, M, 6] = (position at t, its change to
+    t+1, transparency at t and at t+1). Input of the particle probe (`train_mapping`)."""
+    return torch.cat([pos[:, :-1], pos[:, 1:] - pos[:, :-1], transp[:, :-1], transp[:, 1:]], -1)
 
 
 # ------------------------------------------------------------------------------ training
@@ -279,7 +294,7 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
                   loss: str = "l1", split: str = "train", val_split: Optional[str] = "val",
                   window_stride: int = 1, seed: int = 0, device="auto", ckpt_every: int = 500,
                   progress: bool = True, overwrite: bool = False,
-                  world_source: Optional[dict] = None) -> FitResult:
+                  world_source: Optional[dict] = None, probe_particles: bool = False) -> FitResult:
     """Train the mapping network on `data_dir` with the frozen LPWM `world` (config
     `world_cfg`, an LpwmConfig) and write the policy folder `out` (mapping + world weights).
 
@@ -287,6 +302,11 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     The latent actions of the data are computed once (`latent_action_pairs`), then `steps`
     Adam steps on random batches of pairs; every `ckpt_every` steps the validation L1 (on
     `val_split`, when the data has it) is measured and the policy folder is updated.
+
+    probe_particles: first train the same network, for the same steps, on the encoder's
+    particle changes of the same transitions (`particle_changes`) instead of the latent actions,
+    and report its validation loss as `val_particle_loss`: how much of the action the particles
+    themselves show. A mapping far above it says the latent actions lose what the particles see.
     """
     out = check_new_folder(out, overwrite)
     dev = resolve_device(device)
@@ -294,36 +314,64 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     world = world.to(dev).eval()
     for p in world.parameters():
         p.requires_grad_(False)
-    train = latent_action_pairs(world, data_dir, split, window_stride, device=dev, progress=progress)
+    train = latent_action_pairs(world, data_dir, split, window_stride, device=dev, progress=progress,
+                                particles=probe_particles)
     val = None
     if val_split:
         try:
             val = latent_action_pairs(world, data_dir, val_split, window_stride, device=dev,
-                                      progress=progress, latents="both")
+                                      progress=progress, latents="both", particles=probe_particles)
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
+    if probe_particles and val is None:
+        raise ValueError("probe_particles needs a validation split (val_split)")
     n_tok, d_c = train["z"].shape[1:]
     cfg = MappingConfig(context_dim=int(d_c), n_tokens=int(n_tok),
                         action_dim=int(train["actions"].shape[1]))
     cfg = MappingConfig.from_dict({**cfg.to_dict(), **(mapping or {})})
+    a_train = train["actions"].to(dev)
+
+    def regressor(net: MappingNetwork, x_train: torch.Tensor):
+        """(step_fn, loss_on) training `net` on inputs x_train [S, N, d] -> a_train."""
+        opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        x_train = x_train.to(dev)
+
+        def step_fn(step: int) -> float:
+            net.train()
+            idx = torch.randint(0, len(x_train), (batch_size,), generator=gen).to(dev)
+            return optimizer_step(opt, action_loss(net(x_train[idx][:, None])[:, 0], a_train[idx], kind=loss))
+
+        @torch.no_grad()
+        def loss_on(x_all: torch.Tensor, actions: torch.Tensor) -> float:
+            net.eval()
+            total = 0.0
+            for s in range(0, len(x_all), 4096):
+                x, a = x_all[s:s + 4096].to(dev), actions[s:s + 4096].to(dev)
+                total += action_loss(net(x[:, None])[:, 0], a, kind=loss).item() * len(x)
+            return total / len(x_all)
+
+        return step_fn, loss_on
+
+    extra: dict = {}
+    if probe_particles:
+        n_part, d_part = train["particles"].shape[1:]
+        probe_cfg = MappingConfig.from_dict({**cfg.to_dict(), "context_dim": int(d_part),
+                                             "n_tokens": int(n_part)})
+        # its own RNG stream: the mapping network below is the same with or without the probe
+        with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
+            torch.manual_seed(seed + 1)
+            probe_step, probe_loss = regressor(MappingNetwork(probe_cfg).to(dev), train["particles"])
+            fit(probe_step, steps, save_fn=lambda step, record: None, ckpt_every=steps,
+                progress=progress, desc="particle probe")
+            extra["val_particle_loss"] = probe_loss(val["particles"], val["actions"])
+        print(f"particle probe: val {loss} {extra['val_particle_loss']:.4f}", flush=True)
+
     net = MappingNetwork(cfg).to(dev)
-    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
-    z_train, a_train = train["z"].to(dev), train["actions"].to(dev)
-    gen = torch.Generator(device="cpu").manual_seed(seed)
+    step_fn, loss_on_x = regressor(net, train["z"])
 
-    def step_fn(step: int) -> float:
-        net.train()
-        idx = torch.randint(0, len(z_train), (batch_size,), generator=gen).to(dev)
-        return optimizer_step(opt, action_loss(net(z_train[idx][:, None])[:, 0], a_train[idx], kind=loss))
-
-    @torch.no_grad()
     def loss_on(pairs: dict) -> float:
-        net.eval()
-        total = 0.0
-        for s in range(0, len(pairs["z"]), 4096):
-            z, a = pairs["z"][s:s + 4096].to(dev), pairs["actions"][s:s + 4096].to(dev)
-            total += action_loss(net(z[:, None])[:, 0], a, kind=loss).item() * len(z)
-        return total / len(pairs["z"])
+        return loss_on_x(pairs["z"], pairs["actions"])
 
     def val_fn() -> Optional[float]:
         return None if val is None else loss_on(val)
@@ -340,13 +388,11 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
         "world": {"config": world_cfg.to_dict(), **(world_source or {})},
         "action_dim": cfg.action_dim, "image_size": p.image_size, "n_views": p.n_views,
         "data": {"path": str(Path(data_dir).resolve()), "split": split, "val_split": val_split,
-                 "pairs": len(z_train), "val_pairs": None if val is None else len(val["z"]),
-                 "window_stride": window_stride},
+                 "pairs": len(train["z"]), "val_pairs": None if val is None else len(val["z"]),
+                 "window_stride": window_stride, "probe_particles": probe_particles},
         "optim": {"steps": steps, "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
                   "loss": loss, "seed": seed},
     }
-
-    extra: dict = {}
 
     def save_fn(step: int, record: dict) -> None:
         if val is not None:
