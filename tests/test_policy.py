@@ -19,7 +19,8 @@ from lpwm.policy.controller import ControllerConfig, LPWMController, particle_go
 from lpwm.policy.gcbc import GCBCPolicy, train_gcbc
 from lpwm.policy.mapping import (MappingConfig, MappingNetwork, check_world_model, encode_states,
                                  images_of, inverse_latent_actions, latent_action_pairs,
-                                 load_lpwm_policy, particle_changes, train_mapping)
+                                 load_lpwm_policy, load_particle_mapping, particle_changes,
+                                 train_mapping)
 from lpwm.policy.store import PolicyError, load_policy, save_policy
 from lpwm.world_model import build_model
 
@@ -205,6 +206,41 @@ def test_particle_probe_reports_without_changing_the_mapping(dataset, tmp_path):
         torch.testing.assert_close(net1.state_dict()[k], t)
     with pytest.raises(ValueError, match="validation split"):
         train_mapping(world, cfg, dataset, tmp_path / "c", probe_particles=True, val_split=None, **kw)
+    probe = load_particle_mapping(tmp_path / "b")
+    assert probe.cfg.n_tokens == 16 and probe.cfg.context_dim == 6
+    with pytest.raises(PolicyError, match="--probe-particles"):
+        load_particle_mapping(tmp_path / "a")
+
+
+def test_controller_maps_imagined_particle_changes():
+    """latent="particles": the particle probe maps the imagined transitions' particle changes,
+    from the last real frame on; the controller refuses the option without a probe."""
+    world, _ = micro_world()
+    net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2)).eval()
+    probe = MappingNetwork(MappingConfig(6, 16, 2, dim=32, heads=2)).eval()
+    cfg = ControllerConfig(history=2, horizon=2, latent="particles", sample=False)
+    with pytest.raises(ValueError, match="particle mapping"):
+        LPWMController(world, net, cfg)
+    ctrl = LPWMController(world, net, cfg, particle_mapping=probe)
+    rng = np.random.default_rng(1)
+    ctrl.reset(rng.integers(0, 255, (1, SIZE, SIZE, 3), dtype=np.uint8), seed=0)
+    obs = [rng.integers(0, 255, (1, SIZE, SIZE, 3), dtype=np.uint8) for _ in range(2)]
+    ctrl.act(obs[0])
+    ctrl.act(obs[0])
+    ctrl.act(obs[1])  # replans with two real frames
+    plan = ctrl.last_plan
+    # the same rollout by hand: the world model's means, seeded like the controller
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(ctrl.plans):
+        seed = int(torch.randint(0, 2**62, (1,), generator=gen))
+    clip = images_of(np.stack([obs[0], obs[1]])[None], "cpu")
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        roll = world.rollout(clip, cond=2, horizon=2, mode="policy", deterministic=True,
+                             goal=ctrl.goal)
+    want = probe(particle_changes(roll.z_pos[:, 1:], roll.z_transp[:, 1:]))[0]
+    torch.testing.assert_close(torch.from_numpy(plan.actions), want)
+    assert not torch.allclose(torch.from_numpy(plan.actions), net(roll.z_context[:, 1:])[0])
 
 
 def test_latent_action_pair_count(dataset):
@@ -340,6 +376,10 @@ def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path, capsys):
                       "--env-opt", "num_objects=1", "--no-progress", "--out", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert rep["policy"]["kind"] == "lpwm" and rep["policy"]["controller"]["horizon"] == 2
+    assert lpwm_main(["policy", "eval", str(pol), "--env", "pusher", "--episodes", "1", "--max-steps", "2",
+                      "--env-opt", "num_objects=1", "--no-progress", "--latent", "particles",
+                      "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["policy"]["controller"]["latent"] == "particles"
     assert lpwm_main(["policy", "eval", str(pol), "--baseline", "gcbc", "--env", "pusher",
                       "--episodes", "1"]) == 2  # a clear error: not a GCBC policy
 

@@ -107,9 +107,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--history", type=int, default=2, help="real frames conditioning each rollout")
     c.add_argument("--candidates", type=int, default=1, help="sampled plans per step, best kept")
     c.add_argument("--mean", action="store_true", help="latent-policy means instead of samples")
-    c.add_argument("--latent", choices=("inverse", "policy"), default="inverse",
-                   help="map the inverse head's latents on the imagined particles (paper) or the "
-                        "policy's samples")
+    c.add_argument("--latent", choices=("inverse", "policy", "particles"), default="inverse",
+                   help="map the inverse head's latents on the imagined particles (paper), the "
+                        "policy's samples, or the imagined particles' changes (the particle probe "
+                        "of `policy train --probe-particles`; not in the paper)")
     c.add_argument("--score", choices=("particles", "pixels"), default="particles",
                    help="how candidates are ranked against the goal")
     _common(e)
@@ -216,13 +217,14 @@ def build_policy(args):
                              "a GCBC one (train it with `lpwm policy train-gcbc`)")
         return GCBCPolicy.load(args.policy, device), desc
     from lpwm.policy.controller import ControllerConfig, LPWMController
-    from lpwm.policy.mapping import load_lpwm_policy
+    from lpwm.policy.mapping import load_lpwm_policy, load_particle_mapping
 
     world, mapping, _ = load_lpwm_policy(args.policy, device)
     ccfg = ControllerConfig(horizon=args.horizon, execute=args.execute, history=args.history,
                             candidates=args.candidates, sample=not args.mean, latent=args.latent,
                             score=args.score)
-    ctrl = LPWMController(world, mapping, ccfg, device=device)
+    probe = load_particle_mapping(args.policy, device) if args.latent == "particles" else None
+    ctrl = LPWMController(world, mapping, ccfg, device=device, particle_mapping=probe)
     desc["controller"] = dataclasses.asdict(ctrl.cfg)
     return ctrl, desc
 

@@ -10,7 +10,9 @@ Each plan, from the last observed frames and the goal image:
    counting the current one);
 2. re-run the latent inverse-dynamics head on the imagined particle trajectory, giving k latent
    actions (the paper found the inverse latents map better than the policy's own samples:
-   they match what the mapping network was trained on; `latent="policy"` uses the samples);
+   they match what the mapping network was trained on; `latent="policy"` uses the samples;
+   `latent="particles"`, not in the paper, maps the imagined particles' own changes with the
+   particle probe of `lpwm policy train --probe-particles` instead of latent actions);
 3. map them to k real actions and execute the first `execute` (default all k) of them, then
    observe and plan again, until the episode ends.
 
@@ -30,7 +32,10 @@ import numpy as np
 import torch
 
 from lpwm.policy.mapping import (STATE_KEYS, check_world_model, encode_states, goal_images_of,
-                                 images_of, inverse_latent_actions, view_major)
+                                 images_of, inverse_latent_actions, particle_changes, view_major)
+
+
+LATENTS = ("inverse", "policy", "particles")  # what the controller maps to actions
 
 
 @dataclass
@@ -39,7 +44,8 @@ class ControllerConfig:
     window); execute: actions executed before replanning (None: all k); history: real frames
     conditioning each rollout (1 <= history <= T+1); candidates: latent-action sequences sampled
     per plan (in one batched rollout); sample: sample latent actions from the latent policy (the
-    paper) or take its means; latent: "inverse" (paper) or "policy"; score: "particles" or
+    paper) or take its means; latent: "inverse" (paper), "policy" or "particles" (the imagined
+    particle changes through the particle probe, not in the paper); score: "particles" or
     "pixels" (how candidates are ranked); feat_weight: weight of the feature distance in the
     particle score."""
 
@@ -63,8 +69,8 @@ class ControllerConfig:
             raise ValueError(f"controller execute={self.execute} must be in [1, horizon={k}]")
         if self.candidates < 1:
             raise ValueError(f"controller candidates={self.candidates} must be >= 1")
-        if self.latent not in ("inverse", "policy"):
-            raise ValueError(f"controller latent={self.latent!r}: expected 'inverse' or 'policy'")
+        if self.latent not in LATENTS:
+            raise ValueError(f"controller latent={self.latent!r}: expected one of {', '.join(LATENTS)}")
         if self.score not in ("particles", "pixels"):
             raise ValueError(f"controller score={self.score!r}: expected 'particles' or 'pixels'")
         return ControllerConfig(k, e, self.history, self.candidates, self.sample, self.latent,
@@ -104,18 +110,23 @@ class LPWMController:
     """The closed-loop policy: `reset(goal)` once per episode, then `act(obs)` every step.
 
     world: a goal-conditioned LPWM (frozen, eval mode; an unconditional one also runs, and then
-    the goal acts only through the choice among candidates); mapping: a trained MappingNetwork.
-    Observations and goals are uint8 [V, H, W, 3].
+    the goal acts only through the choice among candidates); mapping: a trained MappingNetwork;
+    particle_mapping: the policy's particle probe (`load_particle_mapping`), needed for
+    `latent="particles"`. Observations and goals are uint8 [V, H, W, 3].
     """
 
     name = "lpwm"
 
     def __init__(self, world, mapping, config: Optional[ControllerConfig] = None,
-                 device="cpu", seed: int = 0):
+                 device="cpu", seed: int = 0, particle_mapping=None):
         check_world_model(world)
         self.world, self.mapping = world.eval(), mapping.eval()
         self.T = world.cfg.world.horizon
         self.cfg = (config or ControllerConfig()).validate(self.T)
+        if self.cfg.latent == "particles" and particle_mapping is None:
+            raise ValueError("controller latent='particles' needs the policy's particle mapping "
+                             "(train it with `lpwm policy train ... --probe-particles`)")
+        self.particle_mapping = None if particle_mapping is None else particle_mapping.eval()
         self.device = torch.device(device)
         p = world.cfg.particles
         self.image_size, self.n_views = p.image_size, p.n_views
@@ -175,9 +186,12 @@ class LPWMController:
         if cfg.latent == "inverse":
             states = {k: getattr(roll, k) for k in STATE_KEYS}
             z = inverse_latent_actions(self.world, states, roll.goal_proj, first=cond - 1)
-        else:
+        elif cfg.latent == "policy":
             z = roll.z_context[:, cond - 1:]
-        actions = self.mapping(view_major(z, V)).cpu().numpy()  # [N, k, A]
+        else:  # the imagined transitions' own particle changes, from the last real frame on
+            z = particle_changes(roll.z_pos[:, cond - 1:], roll.z_transp[:, cond - 1:])
+        net = self.particle_mapping if cfg.latent == "particles" else self.mapping
+        actions = net(view_major(z, V)).cpu().numpy()  # [N, k, A]
         scores = self._scores(roll) if N > 1 else np.zeros(1)
         best = int(np.argmin(scores))
         self.plans += 1

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.transformer import Attention, Mlp
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
-from lpwm.policy.store import check_new_folder, load_policy, save_policy
+from lpwm.policy.store import PolicyError, check_new_folder, load_policy, save_policy
 
 STATE_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")  # ContextModule order
 
@@ -354,6 +354,7 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
         return step_fn, loss_on
 
     extra: dict = {}
+    probe_net, probe_cfg = None, None
     if probe_particles:
         n_part, d_part = train["particles"].shape[1:]
         probe_cfg = MappingConfig.from_dict({**cfg.to_dict(), "context_dim": int(d_part),
@@ -361,7 +362,8 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
         # its own RNG stream: the mapping network below is the same with or without the probe
         with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
             torch.manual_seed(seed + 1)
-            probe_step, probe_loss = regressor(MappingNetwork(probe_cfg).to(dev), train["particles"])
+            probe_net = MappingNetwork(probe_cfg).to(dev)
+            probe_step, probe_loss = regressor(probe_net, train["particles"])
             fit(probe_step, steps, save_fn=lambda step, record: None, ckpt_every=steps,
                 progress=progress, desc="particle probe")
             extra["val_particle_loss"] = probe_loss(val["particles"], val["actions"])
@@ -393,13 +395,17 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
         "optim": {"steps": steps, "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
                   "loss": loss, "seed": seed},
     }
+    if probe_cfg is not None:
+        meta["particle_mapping"] = probe_cfg.to_dict()
 
     def save_fn(step: int, record: dict) -> None:
         if val is not None:
             extra.update(val_const_loss=val_const,
                          val_policy_loss=loss_on({"z": val["z_policy"], "actions": val["actions"]}))
-        save_policy(out, "lpwm", {"mapping": net.state_dict(), "world": world.state_dict()},
-                    dict(meta, train={**record, **extra}))
+        weights = {"mapping": net.state_dict(), "world": world.state_dict()}
+        if probe_net is not None:  # kept: the controller can map imagined particle changes with it
+            weights["particle_mapping"] = probe_net.state_dict()
+        save_policy(out, "lpwm", weights, dict(meta, train={**record, **extra}))
 
     result = fit(step_fn, steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=ckpt_every,
                  progress=progress, desc="mapping")
@@ -419,3 +425,15 @@ def load_lpwm_policy(folder, device="cpu"):
     net = MappingNetwork(MappingConfig.from_dict(meta["mapping"]))
     net.load_state_dict(weights["mapping"])
     return world.to(device).eval(), net.to(device).eval(), meta
+
+
+def load_particle_mapping(folder, device="cpu") -> MappingNetwork:
+    """The particle probe of an "lpwm" policy folder (trained with `probe_particles`): particle
+    changes [B, T, V*M, 6] -> actions [B, T, A], in eval mode (`latent="particles"`)."""
+    meta, weights = load_policy(folder, kind="lpwm", device=device)
+    if "particle_mapping" not in weights or "particle_mapping" not in meta:
+        raise PolicyError(f"{folder}: no particle mapping; train the policy with "
+                          "`lpwm policy train ... --probe-particles`")
+    net = MappingNetwork(MappingConfig.from_dict(meta["particle_mapping"]))
+    net.load_state_dict(weights["particle_mapping"])
+    return net.to(device).eval()
