@@ -191,6 +191,15 @@ def test_particle_changes_follow_the_pairs(dataset):
     torch.testing.assert_close(want[1, :, 2:4], st["z_pos"][0, 2] - st["z_pos"][0, 1])
 
 
+def test_pair_memory_estimate_counts_what_is_returned(dataset):
+    """The memory guard counts the particle changes too (train split: 57 pairs of 17 latent
+    actions x 7 values, plus 16 particles x 6 values with particles=True: 27 kB vs 49 kB)."""
+    world, _ = micro_world()
+    latent_action_pairs(world, dataset, "train", progress=False, max_gb=4e-5)
+    with pytest.raises(ValueError, match="window-stride"):
+        latent_action_pairs(world, dataset, "train", progress=False, max_gb=4e-5, particles=True)
+
+
 def test_particle_probe_reports_without_changing_the_mapping(dataset, tmp_path):
     world, cfg = micro_world()
     kw = dict(steps=4, batch_size=8, ckpt_every=4, mapping={"dim": 32, "heads": 2}, progress=False)

@@ -235,7 +235,10 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
         raise ValueError(f"{data_dir} has {V} view(s); the world model expects {model.cfg.particles.n_views}")
     n_tok = V * (model.cfg.particles.n_particles + 1)
     est = sum(max(int(L) - T, 1) for L in episodes.lengths) / window_stride * T
-    est_gb = est * n_tok * model.cfg.world.context_dim * 4 / 1e9
+    per_pair = n_tok * model.cfg.world.context_dim * (2 if latents == "both" else 1)
+    if particles:
+        per_pair += V * model.cfg.particles.n_particles * 6
+    est_gb = est * per_pair * 4 / 1e9
     if est_gb > max_gb:
         raise ValueError(f"about {est_gb:.1f} GB of latent actions for split {split!r} (more than "
                          f"{max_gb} GB); raise --window-stride")
