@@ -311,6 +311,8 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     and report its validation loss as `val_particle_loss`: how much of the action the particles
     themselves show. A mapping far above it says the latent actions lose what the particles see.
     """
+    if probe_particles and not val_split:
+        raise ValueError("probe_particles needs a validation split (val_split)")
     out = check_new_folder(out, overwrite)
     dev = resolve_device(device)
     torch.manual_seed(seed)
@@ -327,7 +329,7 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
     if probe_particles and val is None:
-        raise ValueError("probe_particles needs a validation split (val_split)")
+        raise ValueError(f"probe_particles needs a validation split; {val_split!r} has none")
     n_tok, d_c = train["z"].shape[1:]
     cfg = MappingConfig(context_dim=int(d_c), n_tokens=int(n_tok),
                         action_dim=int(train["actions"].shape[1]))
