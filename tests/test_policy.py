@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 
 import numpy as np
 import pytest
@@ -252,6 +253,63 @@ def test_controller_maps_imagined_particle_changes():
     assert not torch.allclose(torch.from_numpy(plan.actions), net(roll.z_context[:, 1:])[0])
 
 
+def test_diagnose_scores_each_stage_like_a_window_by_window_computation(dataset):
+    """`diagnose` batches windows and samples; each row equals the same stage computed one
+    window at a time with the public functions."""
+    from lpwm.data.dataset import EpisodeDataset
+    from lpwm.policy.controller import rollout_actions
+    from lpwm.policy.diagnose import diagnose
+
+    world, _ = micro_world()
+    torch.manual_seed(3)
+    with torch.no_grad():  # AdaLN-Zero starts at identity: make the latent actions matter
+        for p in list(world.dynamics.parameters()) + list(world.context.parameters()):
+            p.add_(0.05 * torch.randn_like(p))
+    net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2)).eval()
+    probe = MappingNetwork(MappingConfig(6, 16, 2, dim=32, heads=2)).eval()
+    d = diagnose(world, net, dataset, "val", particle_mapping=probe, every=1, samples=3, progress=False)
+    item = EpisodeDataset(dataset, "val")[0]  # 10 frames, 9 real; T = 3, history 2 -> k = 2
+    frames, acts = item["frames"], torch.from_numpy(item["actions"]).float()
+    starts = list(range(1, 9 - 2))
+    assert d.windows == len(starts) and d.settings["horizon"] == 2
+    goal = torch.from_numpy(item["goal"]).permute(0, 3, 1, 2).float() / 255.0
+    want = {k: [] for k in ("previous action", "real", "imagined, true latent actions",
+                            "real (particle probe)", "imagined, latent policy means")}
+    with torch.no_grad():
+        for t in starts:
+            truth = acts[t:t + 2]
+            want["previous action"].append((acts[t - 1] - truth).abs().sum(-1).mean())
+            clip = images_of(frames[t - 1:t + 3][None], "cpu")
+            states = encode_states(world, clip)
+            gp = world.goal_projection(goal)
+            z = inverse_latent_actions(world, states, gp, first=1)
+            want["real"].append((net(z)[0] - truth).abs().sum(-1).mean())
+            ch = particle_changes(states["z_pos"][:, 1:], states["z_transp"][:, 1:])
+            want["real (particle probe)"].append((probe(ch)[0] - truth).abs().sum(-1).mean())
+            roll = world.rollout(clip, cond=2, horizon=2, mode="latent_action", deterministic=True, goal=goal)
+            want["imagined, true latent actions"].append(
+                (rollout_actions(world, roll, 2, "inverse", net)[0] - truth).abs().sum(-1).mean())
+            roll = world.rollout(clip[:, :2], cond=2, horizon=2, mode="policy", deterministic=True, goal=goal)
+            want["imagined, latent policy means"].append(
+                (rollout_actions(world, roll, 2, "inverse", net)[0] - truth).abs().sum(-1).mean())
+    for name, vals in want.items():
+        assert d.rows[name] == pytest.approx(float(torch.stack(vals).mean()), rel=1e-4, abs=1e-5), name
+    median = acts[:8].median(0).values
+    truths = torch.stack([acts[t:t + 2] for t in starts])
+    assert d.rows["constant"] == pytest.approx(float((truths - median).abs().sum(-1).mean()), rel=1e-5)
+    assert "imagined, latent policy samples (particle probe)" in d.rows
+    assert all(np.isfinite(v) for v in d.rows.values())
+    again = diagnose(world, net, dataset, "val", particle_mapping=probe, every=1, samples=3, progress=False)
+    assert again.rows == d.rows  # seeded: the samples repeat
+    other = diagnose(world, net, dataset, "val", every=1, samples=3, seed=1, progress=False)
+    assert other.rows["imagined, latent policy samples"] != d.rows["imagined, latent policy samples"]
+    assert "real (particle probe)" not in other.rows
+    with pytest.raises(ValueError, match="no window"):
+        diagnose(world, net, dataset, "val", horizon=9, progress=False)
+    with pytest.raises(ValueError, match="history"):
+        diagnose(world, net, dataset, "val", history=5, progress=False)
+
+
 def test_latent_action_pair_count(dataset):
     world, _ = micro_world()
     pairs = latent_action_pairs(world, dataset, "train", progress=False)
@@ -389,6 +447,13 @@ def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path, capsys):
                       "--env-opt", "num_objects=1", "--no-progress", "--latent", "particles",
                       "--out", str(out)]) == 0
     assert json.loads(out.read_text())["policy"]["controller"]["latent"] == "particles"
+    diag = tmp_path / "diag.json"
+    assert lpwm_main(["policy", "diagnose", str(pol), "--data", str(dataset), "--every", "2",
+                      "--no-progress", "--out", str(diag)]) == 0
+    rows = json.loads(diag.read_text())["rows"]
+    said = capsys.readouterr().out
+    assert re.search(rf"real \(particle probe\) +{rows['real (particle probe)']:.4f}\n", said)
+    assert list(rows)[:2] == ["constant", "previous action"]
     assert lpwm_main(["policy", "eval", str(pol), "--baseline", "gcbc", "--env", "pusher",
                       "--episodes", "1"]) == 2  # a clear error: not a GCBC policy
 

@@ -5,6 +5,7 @@ closed loop.
     lpwm policy train-gcbc --data data/pusher --out policies/pusher-gcbc
     lpwm policy eval policies/pusher --env pusher --episodes 20 --seeds 0 1 2 --out eval.json
     lpwm policy eval --baseline random --env pusher --episodes 20 --seeds 0 1 2
+    lpwm policy diagnose policies/pusher --data data/pusher
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ EXAMPLES = """examples:
   lpwm policy eval policies/pusher --env pusher --episodes 20 --seeds 0 1 2 --out out/lpwm.json
   lpwm policy eval policies/gcbc --baseline gcbc --env pusher --episodes 20 --seeds 0 1 2
   lpwm policy eval --baseline random --env pusher --episodes 20 --env-opt image_size=32
+  lpwm policy diagnose policies/pusher --data data/pusher --episodes 100
 """
 
 
@@ -115,6 +117,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="how candidates are ranked against the goal")
     _common(e)
     e.set_defaults(func=run_eval)
+
+    d = sub.add_parser("diagnose", help="offline: which stage of the LPWM controller loses the action",
+                       description="Action errors of the controller's stages on recorded episodes: "
+                                   "the mapping on real transitions, on the dynamics' rollouts with "
+                                   "the true latent actions, and on the latent policy's plans, next "
+                                   "to a constant action and the previous action.")
+    d.add_argument("policy", type=Path, metavar="POLICY", help="an lpwm policy folder (`lpwm policy train`)")
+    d.add_argument("--data", type=Path, required=True, metavar="DIR", help="dataset folder (video, actions, goals)")
+    d.add_argument("--split", default="val")
+    d.add_argument("--episodes", type=int, metavar="N", help="at most N episodes of the split (default all)")
+    d.add_argument("--every", type=int, default=4, metavar="S", help="a window every S frames")
+    d.add_argument("--samples", type=int, default=4, help="latent-policy samples per window")
+    d.add_argument("--horizon", type=int, metavar="K", help="actions per window (default T+1-history)")
+    d.add_argument("--history", type=int, default=2, help="real frames conditioning each rollout")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out", type=Path, metavar="JSON", help="report file (default POLICY/diagnose-SPLIT.json)")
+    _common(d)
+    d.set_defaults(func=run_diagnose)
 
 
 def _setup(args) -> None:
@@ -258,5 +278,34 @@ def run_eval(args) -> int:
                else Path(f"eval-{desc['kind']}-{safe_env}.json"))
     write_report(report, out)
     print(format_report(report))
+    print(f"report: {out}")
+    return 0
+
+
+def run_diagnose(args) -> int:
+    from lpwm.policy.diagnose import diagnose
+    from lpwm.policy.evaluate import write_report
+    from lpwm.policy.loop import resolve_device
+    from lpwm.policy.mapping import load_lpwm_policy, load_particle_mapping
+    from lpwm.policy.store import read_policy_meta
+
+    _setup(args)
+    if not args.data.is_dir():
+        raise ValueError(f"--data {args.data}: no such folder")
+    meta = read_policy_meta(args.policy)
+    if meta["kind"] != "lpwm":
+        raise ValueError(f"{args.policy} holds a {meta['kind']!r} policy; diagnose needs an lpwm "
+                         "policy (`lpwm policy train`)")
+    device = resolve_device(args.device)
+    world, mapping, _ = load_lpwm_policy(args.policy, device)
+    probe = load_particle_mapping(args.policy, device) if "particle_mapping" in meta else None
+    result = diagnose(world, mapping, args.data, args.split, particle_mapping=probe,
+                      horizon=args.horizon, history=args.history, samples=args.samples,
+                      every=args.every, episodes=args.episodes, loss=meta["optim"]["loss"],
+                      seed=args.seed, device=device, progress=not args.no_progress)
+    out = args.out or args.policy / f"diagnose-{args.split}.json"
+    write_report({"policy": str(args.policy.resolve()), "data": str(args.data.resolve()),
+                  **result.to_dict()}, out)
+    print(result.format())
     print(f"report: {out}")
     return 0

@@ -95,6 +95,29 @@ def particle_goal_distance(pos, feat, transp, goal_pos, goal_feat, goal_transp,
             + (wg * to_cand).sum(-1) / wg.sum(-1).clamp_min(1e-6))
 
 
+@torch.no_grad()
+def rollout_actions(world, roll, cond: int, latent: str, net) -> torch.Tensor:
+    """The actions a plan maps from a rollout: [B, k, A] for a `lpwm.rollout.Rollout` (or any
+    object with its particle fields, `goal_proj` and `z_context`) of B*V sequences whose first
+    `cond` frames are real and whose last k transitions are the plan's.
+
+    latent "inverse": the inverse head re-run on the imagined particles (the paper); "policy":
+    the rollout's own latent actions; "particles": the imagined particle changes
+    (`particle_changes`). net: the mapping network for that input (the particle probe for
+    "particles").
+    """
+    if latent == "inverse":
+        states = {k: getattr(roll, k) for k in STATE_KEYS}
+        z = inverse_latent_actions(world, states, roll.goal_proj, first=cond - 1)
+    elif latent == "policy":
+        z = roll.z_context[:, cond - 1:]
+    elif latent == "particles":  # the transitions' own particle changes, from the last real frame on
+        z = particle_changes(roll.z_pos[:, cond - 1:], roll.z_transp[:, cond - 1:])
+    else:
+        raise ValueError(f"latent={latent!r}: expected one of {', '.join(LATENTS)}")
+    return net(view_major(z, world.cfg.particles.n_views))
+
+
 @dataclass
 class Plan:
     """One plan: actions [k, A] (the chosen candidate), the candidates' scores [N], the chosen
@@ -183,15 +206,8 @@ class LPWMController:
             torch.manual_seed(seed)
             roll = self.world.rollout(clip, cond=cond, horizon=cfg.horizon, mode="policy",
                                       deterministic=not cfg.sample, goal=goal)
-        if cfg.latent == "inverse":
-            states = {k: getattr(roll, k) for k in STATE_KEYS}
-            z = inverse_latent_actions(self.world, states, roll.goal_proj, first=cond - 1)
-        elif cfg.latent == "policy":
-            z = roll.z_context[:, cond - 1:]
-        else:  # the imagined transitions' own particle changes, from the last real frame on
-            z = particle_changes(roll.z_pos[:, cond - 1:], roll.z_transp[:, cond - 1:])
         net = self.particle_mapping if cfg.latent == "particles" else self.mapping
-        actions = net(view_major(z, V)).cpu().numpy()  # [N, k, A]
+        actions = rollout_actions(self.world, roll, cond, cfg.latent, net).cpu().numpy()  # [N, k, A]
         scores = self._scores(roll) if N > 1 else np.zeros(1)
         best = int(np.argmin(scores))
         self.plans += 1

@@ -169,6 +169,29 @@ def encode_states(model, x: torch.Tensor, chunk: int = 64) -> dict[str, torch.Te
     return {k: torch.cat([getattr(p, k) for p in parts], 1) for k in STATE_KEYS}
 
 
+def policy_episodes(model, data_dir, split: str, why_actions: str):
+    """(EpisodeDataset, split info) of a split that fits the world model: it has episodes,
+    actions (ValueError ending with `why_actions` otherwise), goal images when the model is
+    goal-conditioned, and the model's number of views."""
+    from lpwm.data.dataset import EpisodeDataset
+    from lpwm.data.format import split_info
+
+    episodes = EpisodeDataset(data_dir, split)
+    if len(episodes) == 0:
+        raise ValueError(f"{data_dir}: split {split!r} has no episodes")
+    info = split_info(data_dir, split)
+    cond = info["conditioning"]
+    if not cond["actions"]:
+        raise ValueError(f"{data_dir}: split {split!r} has no actions; {why_actions}")
+    if model.cfg.world.goal_condition and not cond["goal"]:
+        raise ValueError(f"{data_dir}: split {split!r} has no goal images, but the world model is "
+                         "goal-conditioned")
+    if int(info["views"]) != model.cfg.particles.n_views:
+        raise ValueError(f"{data_dir} has {info['views']} view(s); the world model expects "
+                         f"{model.cfg.particles.n_views}")
+    return episodes, info
+
+
 @torch.no_grad()
 def inverse_latent_actions(model, states: dict[str, torch.Tensor],
                            goal_proj: Optional[torch.Tensor] = None, first: int = 0) -> torch.Tensor:
@@ -214,25 +237,11 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     """
     if latents not in ("inverse", "policy", "both"):
         raise ValueError(f"latents={latents!r}: expected 'inverse', 'policy' or 'both'")
-    from lpwm.data.dataset import EpisodeDataset
-    from lpwm.data.format import split_info
-
     check_world_model(model)
-    T, goal_cond = model.cfg.world.horizon, model.cfg.world.goal_condition
-    episodes = EpisodeDataset(data_dir, split)
-    if len(episodes) == 0:
-        raise ValueError(f"{data_dir}: split {split!r} has no episodes")
-    info = split_info(data_dir, split)
-    cond = info["conditioning"]
-    if not cond["actions"]:
-        raise ValueError(f"{data_dir}: split {split!r} has no actions; the mapping network learns "
-                         "from (video, action) pairs")
-    if goal_cond and not cond["goal"]:
-        raise ValueError(f"{data_dir}: split {split!r} has no goal images, but the world model is "
-                         "goal-conditioned")
+    T = model.cfg.world.horizon
+    episodes, info = policy_episodes(model, data_dir, split, "the mapping network learns from "
+                                                              "(video, action) pairs")
     V = int(info["views"])
-    if V != model.cfg.particles.n_views:
-        raise ValueError(f"{data_dir} has {V} view(s); the world model expects {model.cfg.particles.n_views}")
     n_tok = V * (model.cfg.particles.n_particles + 1)
     est = sum(max(int(L) - T, 1) for L in episodes.lengths) / window_stride * T
     per_pair = n_tok * model.cfg.world.context_dim * (2 if latents == "both" else 1)
@@ -249,7 +258,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
         L = len(item["frames"])
         real = int(item["valid"].sum())
         states = encode_states(model, images_of(item["frames"][None], device))  # [V, L, ...]
-        gp = model.goal_projection(goal_images_of(item["goal"][None], device)) if goal_cond else None
+        gp = (model.goal_projection(goal_images_of(item["goal"][None], device))
+              if model.cfg.world.goal_condition else None)
         W = min(T + 1, L)
         offsets = [o for o in range(0, L - W + 1, window_stride) if o < real - 1]
         actions = torch.from_numpy(item["actions"]).float()
