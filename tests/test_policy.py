@@ -310,6 +310,33 @@ def test_diagnose_scores_each_stage_like_a_window_by_window_computation(dataset)
         diagnose(world, net, dataset, "val", history=5, progress=False)
 
 
+def test_latent_action_use_script_reproduces_the_objective(dataset):
+    """scripts/latent_action_use.py: fed the inverse head's samples, its dynamics KL and context
+    KL are the training objective's (same seed); other feeds change the dynamics KL only."""
+    from pathlib import Path
+
+    from lpwm.data.dataset import WindowDataset, collate
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "latent_action_use.py"
+    spec = importlib.util.spec_from_file_location("latent_action_use", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    world, cfg = micro_world()
+    with torch.no_grad():
+        for p in list(world.dynamics.parameters()) + list(world.context.parameters()):
+            p.add_(0.05 * torch.randn_like(p))
+    data = WindowDataset(dataset, "train", window=4, short="skip")
+    batch = collate([data[i] for i in range(3)])
+    torch.manual_seed(5)
+    _, logs = world.compute_loss(batch, cfg.loss)
+    torch.manual_seed(5)
+    res = mod.measure(world, cfg, batch)
+    assert res["inverse"]["total"] == pytest.approx(logs["kl_dyn"], rel=1e-5)
+    assert res["inverse"]["positions"] == pytest.approx(logs["loss_kl_kp_dyn"], rel=1e-5)
+    assert res["zeros"]["context KL"] == pytest.approx(logs["loss_kl_context"], rel=1e-5)
+    assert res["zeros"]["total"] != pytest.approx(res["inverse"]["total"], rel=1e-3)
+
+
 def test_latent_action_pair_count(dataset):
     world, _ = micro_world()
     pairs = latent_action_pairs(world, dataset, "train", progress=False)
