@@ -19,9 +19,9 @@ from lpwm.data.format import Episode, done_from_length, write_dataset
 from lpwm.policy.controller import ControllerConfig, LPWMController, particle_goal_distance
 from lpwm.policy.gcbc import GCBCPolicy, train_gcbc
 from lpwm.policy.mapping import (MappingConfig, MappingNetwork, check_world_model, encode_states,
-                                 images_of, inverse_latent_actions, latent_action_pairs,
+                                 goal_images_of, images_of, inverse_latent_actions, latent_action_pairs,
                                  load_lpwm_policy, load_particle_mapping, particle_changes,
-                                 train_mapping)
+                                 particle_state, train_mapping)
 from lpwm.policy.store import PolicyError, load_policy, save_policy
 from lpwm.world_model import build_model
 
@@ -220,6 +220,63 @@ def test_particle_probe_reports_without_changing_the_mapping(dataset, tmp_path):
     assert probe.cfg.n_tokens == 16 and probe.cfg.context_dim == 6
     with pytest.raises(PolicyError, match="--probe-particles"):
         load_particle_mapping(tmp_path / "a")
+
+
+def test_state_aware_mapping_reads_particle_states_at_t(dataset, tmp_path):
+    """state=True: per pair, each particle's (position, transparency) at t and zeros for the
+    background token; a mapping network with state_dim=3 needs them, trains on them and
+    keeps reading them after loading."""
+    world, cfg = micro_world()
+    pairs = latent_action_pairs(world, dataset, "val", progress=False, latents="both", state=True)
+    assert pairs["state"].shape == (len(pairs["z"]), 17, 3)
+    from lpwm.data.dataset import EpisodeDataset
+
+    item = EpisodeDataset(dataset, "val")[0]
+    st = encode_states(world, images_of(item["frames"][None], "cpu"))
+    want = particle_state(st["z_pos"][:, :3], st["z_transp"][:, :3])[0]  # transitions 0->1..2->3
+    torch.testing.assert_close(pairs["state"][:3], want)
+    torch.testing.assert_close(want[2, :16, :2], st["z_pos"][0, 2])
+    assert not pairs["state"][:, 16].any()  # the background token
+
+    net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2, state_dim=3)).eval()
+    z, s = pairs["z"][:4, None], pairs["state"][:4, None]
+    with pytest.raises(ValueError, match="state_dim=3"):
+        net(z)
+    with pytest.raises(ValueError, match="state_dim=0"):
+        MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2))(z, s)
+
+    kw = dict(steps=4, batch_size=8, ckpt_every=4, mapping={"dim": 32, "heads": 2}, progress=False)
+    r = train_mapping(world, cfg, dataset, tmp_path / "s", with_state=True, probe_particles=True, **kw)
+    assert np.isfinite(r.val_loss) and np.isfinite(r.extra["val_policy_loss"])
+    _, loaded, meta = load_lpwm_policy(tmp_path / "s")
+    assert loaded.cfg.state_dim == 3 and meta["data"]["with_state"]
+    assert load_particle_mapping(tmp_path / "s").cfg.state_dim == 0
+    moved = s.clone()
+    moved[..., :2] += 0.5
+    assert not torch.allclose(loaded(z, s), loaded(z, moved))
+
+
+def test_controller_gives_a_state_aware_mapping_the_imagined_states():
+    """rollout_actions: a mapping with state_dim > 0 gets the particle states at the start of
+    each mapped transition, from the last real frame on."""
+    from lpwm.policy.controller import rollout_actions
+
+    world, _ = micro_world()
+    net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2, state_dim=3)).eval()
+    rng = np.random.default_rng(2)
+    clip = images_of(rng.integers(0, 255, (1, 2, 1, SIZE, SIZE, 3), dtype=np.uint8), "cpu")
+    goal = goal_images_of(rng.integers(0, 255, (1, 1, SIZE, SIZE, 3), dtype=np.uint8), "cpu")
+    with torch.no_grad():
+        roll = world.rollout(clip, cond=2, horizon=2, mode="policy", deterministic=True, goal=goal)
+        got = rollout_actions(world, roll, 2, "inverse", net)
+        states = {k: getattr(roll, k) for k in ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")}
+        z = inverse_latent_actions(world, states, roll.goal_proj, first=1)
+        state = particle_state(roll.z_pos[:, 1:3], roll.z_transp[:, 1:3])
+        want = net(z, state)
+    assert got.shape == (1, 2, 2)
+    torch.testing.assert_close(got, want)
+    wrong = particle_state(roll.z_pos[:, 2:4], roll.z_transp[:, 2:4])
+    assert not torch.allclose(got, net(z, wrong))
 
 
 def test_controller_maps_imagined_particle_changes():
@@ -481,6 +538,17 @@ def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path, capsys):
     said = capsys.readouterr().out
     assert re.search(rf"real \(particle probe\) +{rows['real (particle probe)']:.4f}\n", said)
     assert list(rows)[:2] == ["constant", "previous action"]
+    spol = tmp_path / "spol"  # the state-aware mapping, through training, closed loop and diagnosis
+    assert lpwm_main(["policy", "train", str(tmp_path / "run"), "--data", str(dataset), "--out", str(spol),
+                      "--steps", "2", "--batch-size", "4", "--dim", "32", "--heads", "2",
+                      "--no-progress", "--with-state"]) == 0
+    assert json.loads((spol / "policy.json").read_text())["mapping"]["state_dim"] == 3
+    assert lpwm_main(["policy", "eval", str(spol), "--env", "pusher", "--episodes", "1", "--max-steps", "2",
+                      "--env-opt", "num_objects=1", "--no-progress", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["policy"]["kind"] == "lpwm"
+    assert lpwm_main(["policy", "diagnose", str(spol), "--data", str(dataset), "--every", "4",
+                      "--no-progress", "--out", str(diag)]) == 0
+    assert np.isfinite(json.loads(diag.read_text())["rows"]["imagined, latent policy means"])
     assert lpwm_main(["policy", "eval", str(pol), "--baseline", "gcbc", "--env", "pusher",
                       "--episodes", "1"]) == 2  # a clear error: not a GCBC policy
 

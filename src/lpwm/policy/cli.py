@@ -74,6 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--probe-particles", action="store_true",
                    help="also train the same network on the encoder's particle changes and report "
                         "its val loss (val_particle_loss): what the particles show of the action")
+    t.add_argument("--with-state", action="store_true",
+                   help="the mapping network also reads each particle's position and transparency "
+                        "at t beside its latent action (not in the paper; docs/policy.md)")
     t.set_defaults(func=run_train)
 
     g = sub.add_parser("train-gcbc", help="train the goal-conditioned behaviour-cloning baseline")
@@ -172,7 +175,7 @@ def run_train(args) -> int:
                       ckpt_every=args.ckpt_every, progress=not args.no_progress,
                       overwrite=args.overwrite,
                       world_source={"checkpoint": str(Path(path).resolve())},
-                      probe_particles=args.probe_particles)
+                      probe_particles=args.probe_particles, with_state=args.with_state)
     val = f", val {r.val_loss:.4f}" if r.val_loss is not None else ""
     if "val_policy_loss" in r.extra:
         val += (f" (best constant action {r.extra['val_const_loss']:.4f}; on the latent policy's "

@@ -32,7 +32,8 @@ import numpy as np
 import torch
 
 from lpwm.policy.mapping import (STATE_KEYS, check_world_model, encode_states, goal_images_of,
-                                 images_of, inverse_latent_actions, particle_changes, view_major)
+                                 images_of, inverse_latent_actions, particle_changes, particle_state,
+                                 view_major)
 
 
 LATENTS = ("inverse", "policy", "particles")  # what the controller maps to actions
@@ -104,7 +105,8 @@ def rollout_actions(world, roll, cond: int, latent: str, net) -> torch.Tensor:
     latent "inverse": the inverse head re-run on the imagined particles (the paper); "policy":
     the rollout's own latent actions; "particles": the imagined particle changes
     (`particle_changes`). net: the mapping network for that input (the particle probe for
-    "particles").
+    "particles"); a state-aware one (`state_dim` > 0, `lpwm policy train --with-state`) also
+    gets the rollout's particle states at the start of each transition (`particle_state`).
     """
     if latent == "inverse":
         states = {k: getattr(roll, k) for k in STATE_KEYS}
@@ -115,7 +117,11 @@ def rollout_actions(world, roll, cond: int, latent: str, net) -> torch.Tensor:
         z = particle_changes(roll.z_pos[:, cond - 1:], roll.z_transp[:, cond - 1:])
     else:
         raise ValueError(f"latent={latent!r}: expected one of {', '.join(LATENTS)}")
-    return net(view_major(z, world.cfg.particles.n_views))
+    V = world.cfg.particles.n_views
+    state = None
+    if net.cfg.state_dim:
+        state = view_major(particle_state(roll.z_pos[:, cond - 1:-1], roll.z_transp[:, cond - 1:-1]), V)
+    return net(view_major(z, V), state)
 
 
 @dataclass

@@ -48,7 +48,9 @@ class MappingConfig:
     context_dim values each; action_dim A. token_embed adds a learned embedding per token
     index: LPWM particle m keeps its patch anchor m, so the index says where a particle lives
     (the paper does not say whether its network has one; `token_embed=False` is the plain
-    permutation-invariant attention pooling)."""
+    permutation-invariant attention pooling). state_dim > 0 (not in the paper; `lpwm policy
+    train --with-state`): each token also gets state_dim values of the particle state at t
+    (`particle_state`: position and transparency; zeros for the background token)."""
 
     context_dim: int
     n_tokens: int
@@ -58,6 +60,7 @@ class MappingConfig:
     heads: int = 4
     dropout: float = 0.0
     token_embed: bool = True
+    state_dim: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -87,14 +90,15 @@ class PoolingBlock(nn.Module):
 
 
 class MappingNetwork(nn.Module):
-    """Latent actions [B, T, N, d_c] (N = V*(M+1)) -> global actions [B, T, A]."""
+    """Latent actions [B, T, N, d_c] (N = V*(M+1)) -> global actions [B, T, A]; with
+    cfg.state_dim > 0 also the particle states state [B, T, N, state_dim] at t."""
 
     def __init__(self, cfg: MappingConfig):
         super().__init__()
         if cfg.dim % cfg.heads:
             raise ValueError(f"mapping dim={cfg.dim} must be divisible by heads={cfg.heads}")
         self.cfg = cfg
-        self.in_proj = nn.Linear(cfg.context_dim, cfg.dim)
+        self.in_proj = nn.Linear(cfg.context_dim + cfg.state_dim, cfg.dim)
         self.token_embed = (nn.Parameter(0.02 * torch.randn(1, cfg.n_tokens, cfg.dim))
                             if cfg.token_embed else None)
         self.act_token = nn.Parameter(0.02 * torch.randn(1, 1, cfg.dim))
@@ -103,21 +107,32 @@ class MappingNetwork(nn.Module):
         self.norm = RMSNorm(cfg.dim)
         self.head = nn.Linear(cfg.dim, cfg.action_dim)
 
-    def tokens(self, z: torch.Tensor) -> torch.Tensor:
-        """z [B, T, N, d_c] -> transformer input [B, T, N+1, D] ([ACT] last)."""
+    def tokens(self, z: torch.Tensor, state: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """z [B, T, N, d_c] (and state [B, T, N, state_dim]) -> transformer input
+        [B, T, N+1, D] ([ACT] last)."""
         b, t, n, d = z.shape
         if (n, d) != (self.cfg.n_tokens, self.cfg.context_dim):
             raise ValueError(f"mapping network built for {self.cfg.n_tokens} latent actions of "
                              f"{self.cfg.context_dim} values per timestep, got [.., {n}, {d}]")
+        if self.cfg.state_dim:
+            want = (b, t, n, self.cfg.state_dim)
+            if state is None or tuple(state.shape) != want:
+                got = None if state is None else list(state.shape)
+                raise ValueError(f"mapping network built with state_dim={self.cfg.state_dim}: "
+                                 f"expected particle states {list(want)}, got {got}")
+            z = torch.cat([z, state], -1)
+        elif state is not None:
+            raise ValueError("mapping network built without particle states (state_dim=0), "
+                             "got some")
         x = self.in_proj(z)
         if self.token_embed is not None:
             x = x + self.token_embed
         act = self.act_token.expand(b * t, 1, -1).reshape(b, t, 1, -1)
         return torch.cat([x, act], dim=2)
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, state: Optional[torch.Tensor] = None) -> torch.Tensor:
         b, t = z.shape[:2]
-        x = self.tokens(z).flatten(0, 1)  # [B*T, N+1, D]: attention pools within a timestep
+        x = self.tokens(z, state).flatten(0, 1)  # [B*T, N+1, D]: attention pools within a timestep
         for block in self.blocks:
             x = block(x)
         return self.head(self.norm(x[:, -1])).view(b, t, -1)
@@ -221,7 +236,7 @@ def inverse_latent_actions(model, states: dict[str, torch.Tensor],
 def latent_action_pairs(model, data_dir, split: str = "train", window_stride: int = 1,
                         batch_windows: int = 64, device="cpu", progress: bool = True,
                         max_gb: float = 4.0, latents: str = "inverse",
-                        particles: bool = False) -> dict[str, torch.Tensor]:
+                        particles: bool = False, state: bool = False) -> dict[str, torch.Tensor]:
     """(latent action, action) pairs of a split, from the frozen LPWM.
 
     Each episode is encoded once (posterior means); the context module then runs on every
@@ -233,6 +248,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     (the inverse latents as "z" and the policy's as "z_policy", from the same pass).
     particles: also return "particles" float [S, V*M, 6], the encoder's view of each pair's
     transition per particle (`particle_changes`), for the particle probe of `train_mapping`.
+    state: also return "state" float [S, V*(M+1), 3], the particle states at t of each pair
+    (`particle_state`), for a mapping network with `state_dim=3`.
     Returns {"z": float [S, V*(M+1), d_c], "actions": float [S, A]} on the CPU.
     """
     if latents not in ("inverse", "policy", "both"):
@@ -247,11 +264,13 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     per_pair = n_tok * model.cfg.world.context_dim * (2 if latents == "both" else 1)
     if particles:
         per_pair += V * model.cfg.particles.n_particles * 6
+    if state:
+        per_pair += n_tok * STATE_DIM
     est_gb = est * per_pair * 4 / 1e9
     if est_gb > max_gb:
         raise ValueError(f"about {est_gb:.1f} GB of latent actions for split {split!r} (more than "
                          f"{max_gb} GB); raise --window-stride")
-    zs, zps, parts, acts = [], [], [], []
+    zs, zps, parts, sts, acts = [], [], [], [], []
     for e in tqdm(range(len(episodes)), desc=f"latent actions ({split})", disable=not progress,
                   dynamic_ncols=True):
         item = episodes[e]
@@ -278,6 +297,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
                 zps.append(view_major(c.prior_mu[:, :-1], V).cpu()[m])
             if particles:
                 parts.append(view_major(particle_changes(win["z_pos"], win["z_transp"]), V).cpu()[m])
+            if state:
+                sts.append(view_major(particle_state(win["z_pos"][:, :-1], win["z_transp"][:, :-1]), V).cpu()[m])
             acts.append(torch.stack([actions[o:o + W - 1] for o in offs])[m])
     if not acts:
         raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")
@@ -289,6 +310,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
             out["z_policy"] = torch.cat(zps)
     if particles:
         out["particles"] = torch.cat(parts)
+    if state:
+        out["state"] = torch.cat(sts)
     return out
 
 
@@ -299,6 +322,20 @@ def particle_changes(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
     return torch.cat([pos[:, :-1], pos[:, 1:] - pos[:, :-1], transp[:, :-1], transp[:, 1:]], -1)
 
 
+STATE_DIM = 3  # values per token of `particle_state`
+
+
+def particle_state(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
+    """The particle state a state-aware mapping network sees beside each latent action:
+    pos [B, F, M, 2] and transp [B, F, M, 1] -> [B, F, M+1, 3] = (position, transparency) per
+    particle and zeros for the background token (last, as in the latent actions). Where a
+    latent action says that a particle switches on or moves, the state says where it is:
+    the two together locate the motion that the latent action alone leaves ambiguous
+    (docs/policy.md, "Measured")."""
+    x = torch.cat([pos, transp], -1)
+    return torch.cat([x, x.new_zeros(*x.shape[:-2], 1, x.shape[-1])], -2)
+
+
 # ------------------------------------------------------------------------------ training
 
 
@@ -307,7 +344,8 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
                   loss: str = "l1", split: str = "train", val_split: Optional[str] = "val",
                   window_stride: int = 1, seed: int = 0, device="auto", ckpt_every: int = 500,
                   progress: bool = True, overwrite: bool = False,
-                  world_source: Optional[dict] = None, probe_particles: bool = False) -> FitResult:
+                  world_source: Optional[dict] = None, probe_particles: bool = False,
+                  with_state: bool = False) -> FitResult:
     """Train the mapping network on `data_dir` with the frozen LPWM `world` (config
     `world_cfg`, an LpwmConfig) and write the policy folder `out` (mapping + world weights).
 
@@ -320,6 +358,10 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     particle changes of the same transitions (`particle_changes`) instead of the latent actions,
     and report its validation loss as `val_particle_loss`: how much of the action the particles
     themselves show. A mapping far above it says the latent actions lose what the particles see.
+
+    with_state (not in the paper): the mapping network also reads the particle states at t
+    (`particle_state`, MappingConfig.state_dim=3), so that it can tell where the motion its
+    latent actions announce takes place. The controller gives it the imagined states.
     """
     if probe_particles and not val_split:
         raise ValueError("probe_particles needs a validation split (val_split)")
@@ -330,40 +372,50 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     for p in world.parameters():
         p.requires_grad_(False)
     train = latent_action_pairs(world, data_dir, split, window_stride, device=dev, progress=progress,
-                                particles=probe_particles)
+                                particles=probe_particles, state=with_state)
     val = None
     if val_split:
         try:
             val = latent_action_pairs(world, data_dir, val_split, window_stride, device=dev,
-                                      progress=progress, latents="both", particles=probe_particles)
+                                      progress=progress, latents="both", particles=probe_particles,
+                                      state=with_state)
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
     if probe_particles and val is None:
         raise ValueError(f"probe_particles needs a validation split; {val_split!r} has none")
     n_tok, d_c = train["z"].shape[1:]
     cfg = MappingConfig(context_dim=int(d_c), n_tokens=int(n_tok),
-                        action_dim=int(train["actions"].shape[1]))
+                        action_dim=int(train["actions"].shape[1]),
+                        state_dim=STATE_DIM if with_state else 0)
     cfg = MappingConfig.from_dict({**cfg.to_dict(), **(mapping or {})})
     a_train = train["actions"].to(dev)
 
-    def regressor(net: MappingNetwork, x_train: torch.Tensor):
-        """(step_fn, loss_on) training `net` on inputs x_train [S, N, d] -> a_train."""
+    def regressor(net: MappingNetwork, x_train: torch.Tensor, s_train: Optional[torch.Tensor] = None):
+        """(step_fn, loss_on) training `net` on inputs x_train [S, N, d] (and particle states
+        s_train [S, N, state_dim] when the network reads them) -> a_train."""
         opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
         gen = torch.Generator(device="cpu").manual_seed(seed)
         x_train = x_train.to(dev)
+        s_train = None if s_train is None else s_train.to(dev)
+
+        def predict(x: torch.Tensor, st: Optional[torch.Tensor]) -> torch.Tensor:
+            return net(x[:, None], None if st is None else st[:, None])[:, 0]
 
         def step_fn(step: int) -> float:
             net.train()
             idx = torch.randint(0, len(x_train), (batch_size,), generator=gen).to(dev)
-            return optimizer_step(opt, action_loss(net(x_train[idx][:, None])[:, 0], a_train[idx], kind=loss))
+            st = None if s_train is None else s_train[idx]
+            return optimizer_step(opt, action_loss(predict(x_train[idx], st), a_train[idx], kind=loss))
 
         @torch.no_grad()
-        def loss_on(x_all: torch.Tensor, actions: torch.Tensor) -> float:
+        def loss_on(x_all: torch.Tensor, actions: torch.Tensor,
+                    s_all: Optional[torch.Tensor] = None) -> float:
             net.eval()
             total = 0.0
             for s in range(0, len(x_all), 4096):
                 x, a = x_all[s:s + 4096].to(dev), actions[s:s + 4096].to(dev)
-                total += action_loss(net(x[:, None])[:, 0], a, kind=loss).item() * len(x)
+                st = None if s_all is None else s_all[s:s + 4096].to(dev)
+                total += action_loss(predict(x, st), a, kind=loss).item() * len(x)
             return total / len(x_all)
 
         return step_fn, loss_on
@@ -373,7 +425,7 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     if probe_particles:
         n_part, d_part = train["particles"].shape[1:]
         probe_cfg = MappingConfig.from_dict({**cfg.to_dict(), "context_dim": int(d_part),
-                                             "n_tokens": int(n_part)})
+                                             "n_tokens": int(n_part), "state_dim": 0})
         # its own RNG stream: the mapping network below is the same with or without the probe
         with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
             torch.manual_seed(seed + 1)
@@ -385,10 +437,10 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
         print(f"particle probe: val {loss} {extra['val_particle_loss']:.4f}", flush=True)
 
     net = MappingNetwork(cfg).to(dev)
-    step_fn, loss_on_x = regressor(net, train["z"])
+    step_fn, loss_on_x = regressor(net, train["z"], train.get("state"))
 
     def loss_on(pairs: dict) -> float:
-        return loss_on_x(pairs["z"], pairs["actions"])
+        return loss_on_x(pairs["z"], pairs["actions"], pairs.get("state"))
 
     def val_fn() -> Optional[float]:
         return None if val is None else loss_on(val)
@@ -406,7 +458,8 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
         "action_dim": cfg.action_dim, "image_size": p.image_size, "n_views": p.n_views,
         "data": {"path": str(Path(data_dir).resolve()), "split": split, "val_split": val_split,
                  "pairs": len(train["z"]), "val_pairs": None if val is None else len(val["z"]),
-                 "window_stride": window_stride, "probe_particles": probe_particles},
+                 "window_stride": window_stride, "probe_particles": probe_particles,
+                 "with_state": with_state},
         "optim": {"steps": steps, "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
                   "loss": loss, "seed": seed},
     }
@@ -416,7 +469,7 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     def save_fn(step: int, record: dict) -> None:
         if val is not None:
             extra.update(val_const_loss=val_const,
-                         val_policy_loss=loss_on({"z": val["z_policy"], "actions": val["actions"]}))
+                         val_policy_loss=loss_on({**val, "z": val["z_policy"]}))
         weights = {"mapping": net.state_dict(), "world": world.state_dict()}
         if probe_net is not None:  # kept: the controller can map imagined particle changes with it
             weights["particle_mapping"] = probe_net.state_dict()
