@@ -475,3 +475,26 @@ def test_progress_bar_shows_the_time_left_under_a_time_limit(tmp_path):
         assert "time_left=2:2" in mon._bar.postfix  # 2:30 or 2:29 left
     finally:
         mon.close()
+
+
+def test_data_goal_future_gives_the_training_windows_later_frames_as_goals(tmp_path):
+    """data.goal=future / data.max_goal_dist reach the trainer's WindowDatasets (the reference's
+    goal sampling for PandaPush and OGBench); bad values are refused by name."""
+    from lpwm.data.generators.balls import tiny_dataset
+
+    data = tiny_dataset(tmp_path / "data", episodes=10, frames=8, image_size=16)
+    for goal, dist, want in (("future", 2, 2), ("future", 0, None), ("episode", 0, None)):
+        cfg = standin_config(eval_every=2)
+        cfg.data.path, cfg.data.goal, cfg.data.max_goal_dist = str(data), goal, dist
+        trainer = make_trainer(tmp_path / f"run-{goal}-{dist}", cfg.validate(), train_data=None,
+                               collate_fn=None)
+        assert (trainer.val_data.goal_mode, trainer.val_data.max_goal_dist) == (goal, want)
+        train = trainer.stream.loader.dataset
+        assert (train.goal_mode, train.max_goal_dist) == (goal, want)
+    cfg = standin_config()
+    cfg.data.goal = "last"
+    with pytest.raises(ConfigError, match="data.goal"):
+        cfg.validate()
+    cfg.data.goal, cfg.data.max_goal_dist = "future", -1
+    with pytest.raises(ConfigError, match="data.max_goal_dist"):
+        cfg.validate()

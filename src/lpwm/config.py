@@ -184,9 +184,19 @@ class DataConfig:
     path: str = ""
     batch_size: int = 4
     num_workers: int = 0
+    # goal image of each training window (goal-conditioned models): "episode" = the episode's
+    # stored goal; "future" = a random real frame after the window, at most max_goal_dist frames
+    # after it (0 = up to the episode's last real frame): the reference's goals for PandaPush and
+    # OGBench, which sample at most 70 frames ahead
+    goal: str = "episode"
+    max_goal_dist: int = 0
 
     def validate(self, prefix: str) -> None:
         _positive(self, prefix, ["batch_size"])
+        _choice(self, prefix, "goal", ["episode", "future"])
+        if self.max_goal_dist < 0:
+            raise ConfigError(f"{prefix}.max_goal_dist={self.max_goal_dist} must be >= 0 "
+                              "(0: no limit)")
 
 
 @dataclass

@@ -249,10 +249,12 @@ class Trainer:
                     raise ValueError("data.path is empty: give the data folder (--data DIR)")
                 horizon = self.cfg.model.world.horizon
                 window = horizon + 1 if horizon > 1 else 1  # single-image DLP trains on frames
-                train_data = WindowDataset(self.cfg.data.path, "train", window)
+                d = self.cfg.data
+                goals = dict(goal=d.goal, max_goal_dist=d.max_goal_dist or None)
+                train_data = WindowDataset(d.path, "train", window, **goals)
                 if val_data is None and self.cfg.train.eval_every > 0:
                     try:
-                        val_data = WindowDataset(self.cfg.data.path, "val", window)
+                        val_data = WindowDataset(d.path, "val", window, **goals)
                     except (FileNotFoundError, ValueError) as e:
                         notes.append(f"no validation split, so no evaluation ({e})")
         if val_data is not None and len(val_data) == 0:  # type: ignore[arg-type]
