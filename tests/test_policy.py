@@ -324,18 +324,25 @@ def test_diagnose_scores_each_stage_like_a_window_by_window_computation(dataset)
             p.add_(0.05 * torch.randn_like(p))
     net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2)).eval()
     probe = MappingNetwork(MappingConfig(6, 16, 2, dim=32, heads=2)).eval()
-    d = diagnose(world, net, dataset, "val", particle_mapping=probe, every=1, samples=3, progress=False)
+    from lpwm.policy.gcbc import GCBCConfig, GCBCNet
+
+    gcbc = GCBCNet(GCBCConfig(image_size=SIZE, n_views=1, action_dim=2)).eval()
+    d = diagnose(world, net, dataset, "val", particle_mapping=probe, gcbc=gcbc, every=1, samples=3,
+                 progress=False)
     item = EpisodeDataset(dataset, "val")[0]  # 10 frames, 9 real; T = 3, history 2 -> k = 2
     frames, acts = item["frames"], torch.from_numpy(item["actions"]).float()
     starts = list(range(1, 9 - 2))
     assert d.windows == len(starts) and d.settings["horizon"] == 2
     goal = torch.from_numpy(item["goal"]).permute(0, 3, 1, 2).float() / 255.0
-    want = {k: [] for k in ("previous action", "real", "imagined, true latent actions",
+    want = {k: [] for k in ("previous action", "GCBC", "real", "imagined, true latent actions",
                             "real (particle probe)", "imagined, latent policy means")}
     with torch.no_grad():
         for t in starts:
             truth = acts[t:t + 2]
             want["previous action"].append((acts[t - 1] - truth).abs().sum(-1).mean())
+            obs = torch.from_numpy(frames[t:t + 2]).permute(0, 1, 4, 2, 3).float() / 255.0  # [2, V, 3, H, W]
+            a_gcbc = gcbc(obs, goal[None].expand_as(obs))
+            want["GCBC"].append((a_gcbc - truth).abs().sum(-1).mean())
             clip = images_of(frames[t - 1:t + 3][None], "cpu")
             states = encode_states(world, clip)
             gp = world.goal_projection(goal)
@@ -356,7 +363,8 @@ def test_diagnose_scores_each_stage_like_a_window_by_window_computation(dataset)
     assert d.rows["constant"] == pytest.approx(float((truths - median).abs().sum(-1).mean()), rel=1e-5)
     assert "imagined, latent policy samples (particle probe)" in d.rows
     assert all(np.isfinite(v) for v in d.rows.values())
-    again = diagnose(world, net, dataset, "val", particle_mapping=probe, every=1, samples=3, progress=False)
+    again = diagnose(world, net, dataset, "val", particle_mapping=probe, gcbc=gcbc, every=1, samples=3,
+                     progress=False)
     assert again.rows == d.rows  # seeded: the samples repeat
     other = diagnose(world, net, dataset, "val", every=1, samples=3, seed=1, progress=False)
     assert other.rows["imagined, latent policy samples"] != d.rows["imagined, latent policy samples"]
@@ -549,6 +557,12 @@ def test_cli_train_and_eval_lpwm_policy(dataset, tmp_path, capsys):
     assert lpwm_main(["policy", "diagnose", str(spol), "--data", str(dataset), "--every", "4",
                       "--no-progress", "--out", str(diag)]) == 0
     assert np.isfinite(json.loads(diag.read_text())["rows"]["imagined, latent policy means"])
+    gpol = tmp_path / "gpol"
+    assert lpwm_main(["policy", "train-gcbc", "--data", str(dataset), "--out", str(gpol), "--steps", "2",
+                      "--batch-size", "4", "--no-progress"]) == 0
+    assert lpwm_main(["policy", "diagnose", str(spol), "--data", str(dataset), "--every", "4",
+                      "--gcbc", str(gpol), "--no-progress", "--out", str(diag)]) == 0
+    assert list(json.loads(diag.read_text())["rows"])[:3] == ["constant", "previous action", "GCBC"]
     assert lpwm_main(["policy", "eval", str(pol), "--baseline", "gcbc", "--env", "pusher",
                       "--episodes", "1"]) == 2  # a clear error: not a GCBC policy
 

@@ -132,6 +132,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--episodes", type=int, metavar="N", help="at most N episodes of the split (default all)")
     d.add_argument("--every", type=int, default=4, metavar="S", help="a window every S frames")
     d.add_argument("--samples", type=int, default=4, help="latent-policy samples per window")
+    d.add_argument("--gcbc", type=Path, metavar="GCBC_POLICY",
+                   help="also score a GCBC policy (`policy train-gcbc`) on the same windows")
     d.add_argument("--horizon", type=int, metavar="K", help="actions per window (default T+1-history)")
     d.add_argument("--history", type=int, default=2, help="real frames conditioning each rollout")
     d.add_argument("--seed", type=int, default=0)
@@ -287,6 +289,7 @@ def run_eval(args) -> int:
 
 def run_diagnose(args) -> int:
     from lpwm.policy.diagnose import diagnose
+    from lpwm.policy.gcbc import GCBCPolicy
     from lpwm.policy.evaluate import write_report
     from lpwm.policy.loop import resolve_device
     from lpwm.policy.mapping import load_lpwm_policy, load_particle_mapping
@@ -302,7 +305,8 @@ def run_diagnose(args) -> int:
     device = resolve_device(args.device)
     world, mapping, _ = load_lpwm_policy(args.policy, device)
     probe = load_particle_mapping(args.policy, device) if "particle_mapping" in meta else None
-    result = diagnose(world, mapping, args.data, args.split, particle_mapping=probe,
+    gcbc = GCBCPolicy.load(args.gcbc, device).net if args.gcbc else None
+    result = diagnose(world, mapping, args.data, args.split, particle_mapping=probe, gcbc=gcbc,
                       horizon=args.horizon, history=args.history, samples=args.samples,
                       every=args.every, episodes=args.episodes, loss=meta["optim"]["loss"],
                       seed=args.seed, device=device, progress=not args.no_progress)

@@ -10,6 +10,8 @@ t-h+1..t condition the rollout; the expert's actions a_t..a_{t+k-1} are the targ
 
 * ``constant``: the per-dimension median of the split's actions (the mean for MSE);
 * ``previous action``: a_{t-1} for all k steps (what simply continuing the motion gives);
+* ``GCBC``: with a GCBC policy given (``--gcbc``), its action for each real frame t..t+k-1 and
+  the goal: the baseline's one-step error on the very same windows;
 * ``real``: the real frames t-h+1..t+k, mapped as the controller maps a rollout (the inverse
   head on the real particles; with the particle probe, the real particle changes): how well
   the mapping decodes true transitions;
@@ -63,14 +65,15 @@ class Diagnosis:
 
 
 @torch.no_grad()
-def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=None,
+def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=None, gcbc=None,
              horizon: Optional[int] = None, history: int = 2, samples: int = 4, every: int = 4,
              episodes: Optional[int] = None, loss: str = "l1", seed: int = 0, device="cpu",
              progress: bool = True) -> Diagnosis:
     """Score each stage of the controller on recorded episodes (module docstring).
 
     world, mapping: a policy's frozen LPWM and mapping network; particle_mapping: its particle
-    probe, when it has one (adds the same rows mapped from particle changes). horizon: k
+    probe, when it has one (adds the same rows mapped from particle changes); gcbc: a GCBCNet
+    (`lpwm.policy.gcbc`) of the same image size and views, for the "GCBC" row. horizon: k
     (default T+1-history, the controller's); samples: latent-policy samples per window; every:
     spacing of the window starts; episodes: at most this many episodes of the split.
     """
@@ -91,6 +94,12 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
     if particle_mapping is not None:
         nets["particles"] = particle_mapping.to(dev).eval()
     V, goal_cond = world.cfg.particles.n_views, world.cfg.world.goal_condition
+    size = world.cfg.particles.image_size
+    if gcbc is not None:
+        if (gcbc.cfg.image_size, gcbc.cfg.n_views) != (size, V):
+            raise ValueError(f"the GCBC policy sees {gcbc.cfg.n_views} view(s) of {gcbc.cfg.image_size}x"
+                             f"{gcbc.cfg.image_size}, the world model {V} of {size}x{size}")
+        gcbc = gcbc.to(dev).eval()
     first = max(history - 1, 1)  # a_{t-1} must exist for the "previous action" row
 
     sums: dict[str, float] = {}
@@ -125,6 +134,13 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
                 sums[name] = sums.get(name, 0.0) + float(err) * W
 
             add("previous action", prev)
+            if gcbc is not None:  # one action per real frame t..t+k-1, towards the episode's goal
+                if item.get("goal") is None:
+                    raise ValueError(f"{data_dir}: split {split!r} has no goal images for the GCBC row")
+                obs = goal_images_of(np.stack([frames[t + j] for t in starts for j in range(k)]), dev)
+                g = goal_images_of(item["goal"][None], dev)[None]  # [1, V, 3, H, W]
+                obs = obs.view(W * k, *g.shape[1:])
+                add("GCBC", gcbc(obs, g.expand_as(obs)).view(W, k, -1))
             states = encode_states(world, clips(k))
             gp = world.goal_projection(goals(W)) if goal is not None else None
             real_roll = SimpleNamespace(goal_proj=gp, z_context=None, **states)
@@ -153,7 +169,7 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
     truths = torch.cat(targets)
     rows = {"constant": float(action_loss(const.expand_as(truths), truths, kind=loss))}
     rows.update({name: total / count for name, total in sums.items()})
-    order = ["constant", "previous action"] + [s + tag for tag in ("", " (particle probe)") for s in SOURCES]
+    order = ["constant", "previous action", "GCBC"] + [s + tag for tag in ("", " (particle probe)") for s in SOURCES]
     rows = {name: rows[name] for name in order if name in rows}
     settings = {"horizon": k, "history": history, "samples": samples, "every": every,
                 "episodes": n_ep, "split": split, "loss": loss, "seed": seed,
