@@ -402,6 +402,41 @@ def test_latent_action_use_script_reproduces_the_objective(dataset):
     assert res["zeros"]["total"] != pytest.approx(res["inverse"]["total"], rel=1e-3)
 
 
+def test_latent_policy_probe_script_matches_the_training_pairs(dataset):
+    """scripts/latent_policy_probe.py: its inverse latents, latent policy means and states of an
+    episode's first transitions are those of `latent_action_pairs` (one causal window), later
+    ones those of the sliding windows; the probe trains and reports finite errors."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "latent_policy_probe.py"
+    spec = importlib.util.spec_from_file_location("latent_policy_probe", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    world, _ = micro_world()
+    torch.manual_seed(3)
+    with torch.no_grad():
+        for p in world.context.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    got = mod.transitions(world, dataset, "val", progress=False)
+    pairs = latent_action_pairs(world, dataset, "val", progress=False, latents="both", state=True)
+    d = 9 + 2 * world.cfg.particles.feat_dim
+    assert len(got["z"]) == 8 and got["x"].shape == (8, 16, d)  # the val episode: 9 real frames
+    for k_got, k_pairs in (("z", "z"), ("z_policy", "z_policy"), ("state", "state"), ("actions", "actions")):
+        torch.testing.assert_close(got[k_got][:3], pairs[k_pairs][:3])  # window 0..3 (T = 3)
+    # transition 5 -> 6: the pairs' window starting at frame 3 holds it at its third transition
+    # (inverse: frames 3..6) and its prior at frame 5 sees frames 3..5 (T frames)
+    torch.testing.assert_close(got["z"][5], pairs["z"][3 * 3 + 2])
+    torch.testing.assert_close(got["z_policy"][5], pairs["z_policy"][3 * 3 + 2])
+    net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2, state_dim=3)).eval()
+    with torch.no_grad():
+        want = (net(got["z"][:, None], got["state"][:, None])[:, 0] - got["actions"]).abs().sum(-1).mean()
+    assert mod.decoded_error(net, got["z"], got, "l1") == pytest.approx(float(want), rel=1e-5)
+    said = []
+    recs = mod.run_probe(net, got, got, steps=4, every=2, log=said.append)
+    assert [r["step"] for r in recs] == [2, 4] and all(np.isfinite(r["action_error"]) for r in recs)
+    assert "inverse latents" in said[0] and len(said) == 3
+
+
 def test_latent_action_pair_count(dataset):
     world, _ = micro_world()
     pairs = latent_action_pairs(world, dataset, "train", progress=False)

@@ -1,0 +1,150 @@
+"""Can the latent actions of an LPWM's next move be predicted from the state and the goal well
+enough to be decoded into the expert's action?
+
+For every transition t -> t+1 of a split (posterior means of the frozen encoder), this script
+collects the inverse head's latent action (the truth the mapping network was trained on), the
+latent policy's mean p(z_c^t | z^<=t, goal), and a probe input: every particle's position,
+transparency and features at t and its position and transparency at t-1, and the goal image's
+particles (by particle index). It then trains a three-layer MLP (MSE) from the probe input to the
+inverse latents on the training split and, every 500 steps, decodes its validation predictions
+with the policy's mapping network. Printed: the latent MSE to the inverse latents and the
+mapped action error (the policy's loss, L1 by default) of the truth, the latent policy's means,
+the MLP and a constant action.
+
+If the MLP's predictions decode no better than a constant, what can be predicted of the latent
+actions from the state and goal carries none of the action, whatever the latent policy's
+capacity (docs/policy.md, "Measured"). Needs a policy trained with `lpwm policy train
+--with-state` or without; the mapping is used as it was trained.
+
+    python scripts/latent_policy_probe.py POLICY --data DIR [--steps 4000] [--stride 2]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Optional
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from lpwm.policy.loop import action_loss
+from lpwm.policy.mapping import (STATE_KEYS, encode_states, goal_images_of, images_of,
+                                 inverse_latent_actions, load_lpwm_policy, particle_state,
+                                 policy_episodes)
+
+
+@torch.no_grad()
+def policy_means(model, states: dict, goal_proj, n: int) -> torch.Tensor:
+    """The latent policy's means of the transitions 0..n-1 of one sequence ({key: [1, F, ...]}):
+    the prior at frame t of a window of at most T frames ending at t (as the pairs of
+    `latent_action_pairs` see it). Returns [n, M+1, d_c]."""
+    T = model.cfg.world.horizon
+    first = model.context(*(states[k][:, :T] for k in STATE_KEYS), goal_proj=goal_proj).prior_mu[0]
+    out = [first[:min(n, T)]]
+    if n > T:  # windows t+1-T..t for t = T..n-1, in one batch
+        starts = range(1, n - T + 1)
+        win = [torch.cat([states[k][:, s:s + T] for s in starts]) for k in STATE_KEYS]
+        gp = goal_proj.expand(len(starts), *goal_proj.shape[1:])
+        out.append(model.context(*win, goal_proj=gp).prior_mu[:, -1])
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def transitions(model, data_dir, split: str, stride: int = 1, max_episodes: Optional[int] = None,
+                progress: bool = True) -> dict[str, torch.Tensor]:
+    """Per transition t -> t+1 into a real frame (every `stride`-th t of each episode), one view:
+    "x" [S, M, 9 + 2 d_feat] probe input, "z" / "z_policy" [S, M+1, d_c] inverse latents and latent policy
+    means, "state" [S, M+1, 3] (`particle_state` at t), "actions" [S, A]."""
+    if model.cfg.particles.n_views != 1:
+        raise ValueError("latent_policy_probe handles single-view models only")
+    eps, _ = policy_episodes(model, data_dir, split, "the probe compares decoded actions with them")
+    n_ep = len(eps) if max_episodes is None else min(len(eps), int(max_episodes))
+    out: dict[str, list] = {k: [] for k in ("x", "z", "z_policy", "state", "actions")}
+    for e in tqdm(range(n_ep), desc=f"transitions ({split})", disable=not progress, dynamic_ncols=True):
+        item = eps[e]
+        real = int(item["valid"].sum())
+        if real < 2:
+            continue
+        st = encode_states(model, images_of(item["frames"][None, :real], "cpu"))
+        goal = goal_images_of(item["goal"][None], "cpu")
+        g = encode_states(model, goal[:, None])
+        gp = model.goal_projection(goal)
+        z = inverse_latent_actions(model, st, gp)[0]  # [real-1, M+1, d_c]
+        zp = policy_means(model, st, gp, real - 1)
+        pos, tr, ft = st["z_pos"][0], st["z_transp"][0], st["z_feat"][0]
+        goal_x = torch.cat([g["z_pos"][0, 0], g["z_transp"][0, 0], g["z_feat"][0, 0]], -1)
+        t = torch.arange(0, real - 1, stride)
+        prev = (t - 1).clamp_min(0)
+        out["x"].append(torch.cat([pos[t], tr[t], ft[t], pos[prev], tr[prev],
+                                   goal_x.expand(len(t), -1, -1)], -1))
+        out["z"].append(z[t])
+        out["z_policy"].append(zp[t])
+        out["state"].append(particle_state(pos[None], tr[None])[0, t])
+        out["actions"].append(torch.from_numpy(item["actions"][:real - 1]).float()[t])
+    if not out["z"]:
+        raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+def decoded_error(mapping, z: torch.Tensor, pairs: dict, loss: str) -> float:
+    """Action error of the mapping network on latents z [S, N, d_c] with the pairs' states."""
+    with torch.no_grad():
+        state = pairs["state"][:, None] if mapping.cfg.state_dim else None
+        return float(action_loss(mapping(z[:, None], state)[:, 0], pairs["actions"], kind=loss))
+
+
+def run_probe(mapping, train: dict, val: dict, steps: int, loss: str = "l1", seed: int = 0,
+              every: int = 500, log=print) -> list[dict]:
+    """Train the MLP probe and log the table rows; returns one record per evaluation."""
+    torch.manual_seed(seed)
+    mu, sd = train["x"].mean(0), train["x"].std(0).clamp_min(0.05)
+    x, xv = ((train["x"] - mu) / sd).flatten(1), ((val["x"] - mu) / sd).flatten(1)
+    target = train["z"].flatten(1)
+    net = nn.Sequential(nn.Linear(x.shape[1], 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
+                        nn.Linear(512, target.shape[1]))
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    const = train["actions"].median(0).values if loss == "l1" else train["actions"].mean(0)
+    log(f"val {loss}: inverse latents {decoded_error(mapping, val['z'], val, loss):.4f}; latent policy "
+        f"means {decoded_error(mapping, val['z_policy'], val, loss):.4f} (latent MSE "
+        f"{(val['z_policy'] - val['z']).pow(2).mean():.4f}); constant "
+        f"{float(action_loss(const.expand_as(val['actions']), val['actions'], kind=loss)):.4f}")
+    gen = torch.Generator().manual_seed(seed)
+    records = []
+    for step in range(1, steps + 1):
+        idx = torch.randint(0, len(x), (256,), generator=gen)
+        err = (net(x[idx]) - target[idx]).pow(2).mean()
+        opt.zero_grad()
+        err.backward()
+        opt.step()
+        if step % every == 0 or step == steps:
+            with torch.no_grad():
+                pred = net(xv).view_as(val["z"])
+            rec = {"step": step, "latent_mse": float((pred - val["z"]).pow(2).mean()),
+                   "action_error": decoded_error(mapping, pred, val, loss)}
+            records.append(rec)
+            log(f"step {step}: MLP latent MSE {rec['latent_mse']:.4f}, mapped {loss} {rec['action_error']:.4f}")
+    return records
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("policy", help="an lpwm policy folder (`lpwm policy train`)")
+    ap.add_argument("--data", required=True, help="dataset folder (video, actions, goals)")
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--stride", type=int, default=2, help="every S-th training transition")
+    ap.add_argument("--episodes", type=int, help="at most N episodes per split")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    world, mapping, meta = load_lpwm_policy(args.policy)
+    t0 = time.time()
+    train = transitions(world, args.data, "train", args.stride, args.episodes)
+    val = transitions(world, args.data, "val", 1, args.episodes)
+    print(f"{len(train['z'])} training / {len(val['z'])} validation transitions ({time.time() - t0:.0f} s)")
+    run_probe(mapping, train, val, args.steps, meta["optim"]["loss"], args.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
