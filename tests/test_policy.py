@@ -361,11 +361,19 @@ def test_diagnose_scores_each_stage_like_a_window_by_window_computation(dataset)
     median = acts[:8].median(0).values
     truths = torch.stack([acts[t:t + 2] for t in starts])
     assert d.rows["constant"] == pytest.approx(float((truths - median).abs().sum(-1).mean()), rel=1e-5)
+    pool = acts[:8]  # the random plans: 3 draws of k actions from the split's actions per window
+    idx = torch.randint(0, len(pool), (3, len(starts), 2), generator=torch.Generator().manual_seed(0))
+    errs = (pool[idx] - truths).abs().sum(-1).mean(-1)  # [3, W]
+    assert d.rows["random plans (oracle best)"] == pytest.approx(float(errs.min(0).values.mean()), rel=1e-5)
     assert "imagined, latent policy samples (particle probe)" in d.rows
     assert all(np.isfinite(v) for v in d.rows.values())
     again = diagnose(world, net, dataset, "val", particle_mapping=probe, gcbc=gcbc, every=1, samples=3,
                      progress=False)
     assert again.rows == d.rows  # seeded: the samples repeat
+    best = "imagined, latent policy samples (oracle best)"
+    assert d.rows[best] < d.rows["imagined, latent policy samples"]  # 3 samples differ per window
+    one = diagnose(world, net, dataset, "val", every=1, samples=1, progress=False)
+    assert one.rows[best] == pytest.approx(one.rows["imagined, latent policy samples"], rel=1e-6)
     other = diagnose(world, net, dataset, "val", every=1, samples=3, seed=1, progress=False)
     assert other.rows["imagined, latent policy samples"] != d.rows["imagined, latent policy samples"]
     assert "real (particle probe)" not in other.rows

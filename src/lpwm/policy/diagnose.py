@@ -19,7 +19,11 @@ t-h+1..t condition the rollout; the expert's actions a_t..a_{t+k-1} are the targ
   latent actions of the real future (rollout mode "latent_action"), then mapped: what the
   dynamics keeps of the action when it is told the right latent actions;
 * ``imagined, latent policy samples`` and ``... means``: the controller's own plan (rollout
-  mode "policy"): what the closed loop would execute, without its goal-distance ranking.
+  mode "policy"): what the closed loop would execute, without its goal-distance ranking;
+* ``... samples (oracle best)``: per window, the error of the best of the samples, chosen with
+  the true actions: what a perfect ranking of that many candidates could reach at most. Its
+  reference is ``random plans (oracle best)``: as many plans of k actions drawn at random from
+  the split's actions, the best one per window chosen the same way.
 
 Errors are the mean per-step action loss of `lpwm.policy.loop.action_loss` (L1 summed over the
 action dimensions by default), averaged over windows and, for sampled plans, over samples.
@@ -40,7 +44,7 @@ from lpwm.policy.mapping import (check_world_model, encode_states, goal_images_o
                                  policy_episodes)
 
 SOURCES = ("real", "imagined, true latent actions", "imagined, latent policy samples",
-           "imagined, latent policy means")
+           "imagined, latent policy samples (oracle best)", "imagined, latent policy means")
 
 
 @dataclass
@@ -133,6 +137,12 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
                 err = action_loss(pred.view(n, W, k, -1), truth.expand(n, -1, -1, -1), kind=loss)
                 sums[name] = sums.get(name, 0.0) + float(err) * W
 
+            def add_best(name: str, pred: torch.Tensor, n: int) -> None:  # the best of n per window
+                pred = pred.view(n, W, k, -1)
+                err = torch.stack([torch.stack([action_loss(pred[i, w], truth[w], kind=loss)
+                                                for w in range(W)]) for i in range(n)])  # [n, W]
+                sums[name] = sums.get(name, 0.0) + float(err.min(0).values.sum())
+
             add("previous action", prev)
             if gcbc is not None:  # one action per real frame t..t+k-1, towards the episode's goal
                 if item.get("goal") is None:
@@ -156,8 +166,9 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
                 add("real" + tag, rollout_actions(world, real_roll, history, latent, net))
                 add("imagined, true latent actions" + tag,
                     rollout_actions(world, teacher, history, latent, net))
-                add("imagined, latent policy samples" + tag,
-                    rollout_actions(world, policy_sample, history, latent, net), n=samples)
+                sampled = rollout_actions(world, policy_sample, history, latent, net)
+                add("imagined, latent policy samples" + tag, sampled, n=samples)
+                add_best("imagined, latent policy samples (oracle best)" + tag, sampled, samples)
                 add("imagined, latent policy means" + tag,
                     rollout_actions(world, policy_mean, history, latent, net))
             count += W
@@ -168,8 +179,13 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
     const = a.median(0).values if loss == "l1" else a.mean(0)
     truths = torch.cat(targets)
     rows = {"constant": float(action_loss(const.expand_as(truths), truths, kind=loss))}
+    # the oracle row's reference: `samples` plans of k actions drawn from the split's actions
+    gen = torch.Generator().manual_seed(seed)
+    idx = torch.randint(0, len(a), (samples, *truths.shape[:2]), generator=gen).to(a.device)
+    err = (a[idx] - truths).abs() if loss == "l1" else (a[idx] - truths).pow(2)  # [n, W, k, A]
+    rows["random plans (oracle best)"] = float(err.sum(-1).mean(-1).min(0).values.mean())
     rows.update({name: total / count for name, total in sums.items()})
-    order = ["constant", "previous action", "GCBC"] + [s + tag for tag in ("", " (particle probe)") for s in SOURCES]
+    order = ["constant", "previous action", "GCBC", "random plans (oracle best)"] + [s + tag for tag in ("", " (particle probe)") for s in SOURCES]
     rows = {name: rows[name] for name in order if name in rows}
     settings = {"horizon": k, "history": history, "samples": samples, "every": every,
                 "episodes": n_ep, "split": split, "loss": loss, "seed": seed,
