@@ -39,7 +39,7 @@ import torch
 from tqdm import tqdm
 
 from lpwm.policy.controller import LATENTS, rollout_actions
-from lpwm.policy.loop import action_loss
+from lpwm.policy.loop import action_errors, action_loss
 from lpwm.policy.mapping import (check_world_model, encode_states, goal_images_of, images_of,
                                  policy_episodes)
 
@@ -138,9 +138,7 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
                 sums[name] = sums.get(name, 0.0) + float(err) * W
 
             def add_best(name: str, pred: torch.Tensor, n: int) -> None:  # the best of n per window
-                pred = pred.view(n, W, k, -1)
-                err = torch.stack([torch.stack([action_loss(pred[i, w], truth[w], kind=loss)
-                                                for w in range(W)]) for i in range(n)])  # [n, W]
+                err = action_errors(pred.view(n, W, k, -1), truth, kind=loss).mean(-1)  # [n, W]
                 sums[name] = sums.get(name, 0.0) + float(err.min(0).values.sum())
 
             add("previous action", prev)
@@ -182,8 +180,8 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
     # the oracle row's reference: `samples` plans of k actions drawn from the split's actions
     gen = torch.Generator().manual_seed(seed)
     idx = torch.randint(0, len(a), (samples, *truths.shape[:2]), generator=gen).to(a.device)
-    err = (a[idx] - truths).abs() if loss == "l1" else (a[idx] - truths).pow(2)  # [n, W, k, A]
-    rows["random plans (oracle best)"] = float(err.sum(-1).mean(-1).min(0).values.mean())
+    err = action_errors(a[idx], truths, kind=loss).mean(-1)  # [n, W]
+    rows["random plans (oracle best)"] = float(err.min(0).values.mean())
     rows.update({name: total / count for name, total in sums.items()})
     order = ["constant", "previous action", "GCBC", "random plans (oracle best)"] + [s + tag for tag in ("", " (particle probe)") for s in SOURCES]
     rows = {name: rows[name] for name in order if name in rows}

@@ -21,16 +21,21 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return dev
 
 
+def action_errors(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> torch.Tensor:
+    """Per-sample action errors [...] of pred, target [..., A] (broadcast): kind "l1" (the
+    paper's ||a - a_hat||_1) or "mse", both summed over A."""
+    if kind == "l1":
+        return (pred - target).abs().sum(-1)
+    if kind == "mse":
+        return (pred - target).pow(2).sum(-1)
+    raise ValueError(f"loss {kind!r}: expected 'l1' or 'mse'")
+
+
 def action_loss(pred: torch.Tensor, target: torch.Tensor, mask: Optional[torch.Tensor] = None,
                 kind: str = "l1") -> torch.Tensor:
-    """Mean per-sample action error. pred, target [..., A]; mask [...] (True = counted);
-    kind "l1" (the paper's ||a - a_hat||_1, summed over A) or "mse" (summed over A)."""
-    if kind == "l1":
-        err = (pred - target).abs().sum(-1)
-    elif kind == "mse":
-        err = (pred - target).pow(2).sum(-1)
-    else:
-        raise ValueError(f"loss {kind!r}: expected 'l1' or 'mse'")
+    """Mean per-sample action error (`action_errors`). pred, target [..., A]; mask [...]
+    (True = counted)."""
+    err = action_errors(pred, target, kind)
     if mask is None:
         return err.mean()
     mask = mask.to(err.dtype)
