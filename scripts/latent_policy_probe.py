@@ -16,7 +16,12 @@ actions from the state and goal carries none of the action, whatever the latent 
 capacity (docs/policy.md, "Measured"). Needs a policy trained with `lpwm policy train
 --with-state` or without; the mapping is used as it was trained.
 
-    python scripts/latent_policy_probe.py POLICY --data DIR [--steps 4000] [--stride 2]
+With `--target actions` the same MLP regresses the expert's action itself from the same input
+(the policy's loss): behaviour cloning from the particles, the most that any latent policy
+decoded by a mapping could give from this state. Compare it with GCBC's validation loss, which
+reads the same observations and goals as images.
+
+    python scripts/latent_policy_probe.py POLICY --data DIR [--steps 4000] [--stride 2] [--target actions]
 """
 from __future__ import annotations
 
@@ -29,9 +34,9 @@ from torch import nn
 from tqdm import tqdm
 
 from lpwm.policy.loop import action_loss
-from lpwm.policy.mapping import (STATE_KEYS, encode_states, goal_images_of, images_of,
-                                 inverse_latent_actions, load_lpwm_policy, particle_state,
-                                 policy_episodes)
+from lpwm.policy.mapping import load_lpwm_policy
+from lpwm.policy.pairs import (STATE_KEYS, encode_states, goal_images_of, images_of,
+                               inverse_latent_actions, particle_state, policy_episodes)
 
 
 @torch.no_grad()
@@ -95,14 +100,18 @@ def decoded_error(mapping, z: torch.Tensor, pairs: dict, loss: str) -> float:
 
 
 def run_probe(mapping, train: dict, val: dict, steps: int, loss: str = "l1", seed: int = 0,
-              every: int = 500, log=print) -> list[dict]:
-    """Train the MLP probe and log the table rows; returns one record per evaluation."""
+              every: int = 500, log=print, target: str = "latents") -> list[dict]:
+    """Train the MLP probe and log the table rows; returns one record per evaluation
+    ({"step", "latent_mse", "action_error"}; no "latent_mse" with target "actions")."""
+    if target not in ("latents", "actions"):
+        raise ValueError(f"target={target!r}: expected 'latents' or 'actions'")
     torch.manual_seed(seed)
     mu, sd = train["x"].mean(0), train["x"].std(0).clamp_min(0.05)
     x, xv = ((train["x"] - mu) / sd).flatten(1), ((val["x"] - mu) / sd).flatten(1)
-    target = train["z"].flatten(1)
+    to_actions = target == "actions"
+    goal = (train["actions"] if to_actions else train["z"]).flatten(1)
     net = nn.Sequential(nn.Linear(x.shape[1], 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
-                        nn.Linear(512, target.shape[1]))
+                        nn.Linear(512, goal.shape[1]))
     opt = torch.optim.AdamW(net.parameters(), 1e-3)
     const = train["actions"].median(0).values if loss == "l1" else train["actions"].mean(0)
     log(f"val {loss}: inverse latents {decoded_error(mapping, val['z'], val, loss):.4f}; latent policy "
@@ -113,17 +122,24 @@ def run_probe(mapping, train: dict, val: dict, steps: int, loss: str = "l1", see
     records = []
     for step in range(1, steps + 1):
         idx = torch.randint(0, len(x), (256,), generator=gen)
-        err = (net(x[idx]) - target[idx]).pow(2).mean()
+        pred = net(x[idx])
+        err = (action_loss(pred, goal[idx], kind=loss) if to_actions
+               else (pred - goal[idx]).pow(2).mean())
         opt.zero_grad()
         err.backward()
         opt.step()
         if step % every == 0 or step == steps:
             with torch.no_grad():
-                pred = net(xv).view_as(val["z"])
-            rec = {"step": step, "latent_mse": float((pred - val["z"]).pow(2).mean()),
-                   "action_error": decoded_error(mapping, pred, val, loss)}
+                pred = net(xv)
+            if to_actions:
+                rec = {"step": step, "action_error": float(action_loss(pred, val["actions"], kind=loss))}
+                log(f"step {step}: MLP {loss} to the actions {rec['action_error']:.4f}")
+            else:
+                pred = pred.view_as(val["z"])
+                rec = {"step": step, "latent_mse": float((pred - val["z"]).pow(2).mean()),
+                       "action_error": decoded_error(mapping, pred, val, loss)}
+                log(f"step {step}: MLP latent MSE {rec['latent_mse']:.4f}, mapped {loss} {rec['action_error']:.4f}")
             records.append(rec)
-            log(f"step {step}: MLP latent MSE {rec['latent_mse']:.4f}, mapped {loss} {rec['action_error']:.4f}")
     return records
 
 
@@ -135,6 +151,9 @@ def main(argv=None) -> int:
     ap.add_argument("--stride", type=int, default=2, help="every S-th training transition")
     ap.add_argument("--episodes", type=int, help="at most N episodes per split")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--target", choices=("latents", "actions"), default="latents",
+                    help="what the MLP regresses: the inverse latents (decoded by the mapping) or "
+                         "the actions themselves (behaviour cloning from the particles)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     world, mapping, meta = load_lpwm_policy(args.policy)
@@ -142,7 +161,7 @@ def main(argv=None) -> int:
     train = transitions(world, args.data, "train", args.stride, args.episodes)
     val = transitions(world, args.data, "val", 1, args.episodes)
     print(f"{len(train['z'])} training / {len(val['z'])} validation transitions ({time.time() - t0:.0f} s)")
-    run_probe(mapping, train, val, args.steps, meta["optim"]["loss"], args.seed)
+    run_probe(mapping, train, val, args.steps, meta["optim"]["loss"], args.seed, target=args.target)
     return 0
 
 

@@ -12,8 +12,10 @@ from lpwm.data.dataset import EpisodeDataset, WindowDataset, collate
 from lpwm.policy.controller import rollout_actions
 from lpwm.policy.diagnose import diagnose
 from lpwm.policy.gcbc import GCBCConfig, GCBCNet
-from lpwm.policy.mapping import (MappingConfig, MappingNetwork, encode_states, images_of,
-                                 inverse_latent_actions, latent_action_pairs, particle_changes)
+from lpwm.policy.loop import action_loss
+from lpwm.policy.mapping import MappingConfig, MappingNetwork
+from lpwm.policy.pairs import (encode_states, images_of, inverse_latent_actions,
+                               latent_action_pairs, particle_changes)
 from policy_micro import SIZE, load_script, micro_world, write_micro_dataset
 
 torch.set_num_threads(1)
@@ -139,3 +141,11 @@ def test_latent_policy_probe_script_matches_the_training_pairs(dataset):
     recs = mod.run_probe(net, got, got, steps=4, every=2, log=said.append)
     assert [r["step"] for r in recs] == [2, 4] and all(np.isfinite(r["action_error"]) for r in recs)
     assert "inverse latents" in said[0] and len(said) == 3
+    # --target actions: behaviour cloning from the same input, scored on the actions themselves
+    said = []
+    recs = mod.run_probe(net, got, got, steps=300, every=300, log=said.append, target="actions")
+    const = float(action_loss(got["actions"].median(0).values.expand_as(got["actions"]), got["actions"]))
+    assert set(recs[0]) == {"step", "action_error"} and "to the actions" in said[-1]
+    assert recs[0]["action_error"] < 0.5 * const  # 8 transitions: the MLP fits them
+    with pytest.raises(ValueError, match="target"):
+        mod.run_probe(net, got, got, steps=1, target="z")

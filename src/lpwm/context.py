@@ -204,12 +204,19 @@ class LatentActionModule(nn.Module):
         prior_mu, prior_logvar = prior.chunk(2, dim=-1)
         return ContextOut(post_mu, post_logvar, prior_mu, prior_logvar, goal_proj)
 
+    def features(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None, lang=None,
+                 goal_proj: Optional[torch.Tensor] = None, cache: Optional[KVCache] = None,
+                 lang_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The shared backbone's output tokens h [B, F, V*n (+K), D] for per-view tokens
+        x [B*V, F, n, D], which both heads read (`decode`)."""
+        x, c, key_mask = self.condition(x, actions, lang, goal_proj, lang_mask)
+        return self.pte(x, c, cache, key_mask=key_mask)
+
     def run(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None, lang=None,
             goal_proj: Optional[torch.Tensor] = None, cache: Optional[KVCache] = None,
             lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
         """One causal pass over per-view tokens x [B*V, F, n, D] (`forward` of the subclasses)."""
-        x, c, key_mask = self.condition(x, actions, lang, goal_proj, lang_mask)
-        return self.decode(self.pte(x, c, cache, key_mask=key_mask), goal_proj)
+        return self.decode(self.features(x, actions, lang, goal_proj, cache, lang_mask), goal_proj)
 
     def run_step(self, x: torch.Tensor, cache: KVCache, actions: Optional[torch.Tensor] = None,
                  lang=None, goal_proj: Optional[torch.Tensor] = None,

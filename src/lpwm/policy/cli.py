@@ -6,6 +6,7 @@ closed loop.
     lpwm policy eval policies/pusher --env pusher --episodes 20 --seeds 0 1 2 --out eval.json
     lpwm policy eval --baseline random --env pusher --episodes 20 --seeds 0 1 2
     lpwm policy diagnose policies/pusher --data data/pusher
+    lpwm policy ground policies/pusher --data data/pusher --out policies/pusher-grounded
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ EXAMPLES = """examples:
   lpwm policy eval policies/gcbc --baseline gcbc --env pusher --episodes 20 --seeds 0 1 2
   lpwm policy eval --baseline random --env pusher --episodes 20 --env-opt image_size=32
   lpwm policy diagnose policies/pusher --data data/pusher --episodes 100
+  lpwm policy ground policies/pusher --data data/pusher --out policies/pusher-grounded --steps 2000
 """
 
 
@@ -141,6 +143,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _common(d)
     d.set_defaults(func=run_diagnose)
 
+    r = sub.add_parser("ground", help="fine-tune the latent policy's head through the frozen mapping",
+                       description="Not in the paper: fine-tune the latent policy's head of an LPWM "
+                                   "policy so that its latent actions decode to the data's actions "
+                                   "through the policy's frozen mapping network (plus the context "
+                                   "KL); writes a new policy folder (lpwm.policy.grounding).")
+    r.add_argument("policy", type=Path, metavar="POLICY", help="an lpwm policy folder (`lpwm policy train`)")
+    _training(r, steps=2000, batch=128)
+    r.set_defaults(lr=3e-3)
+    r.add_argument("--kl-weight", type=float, default=0.1,
+                   help="weight of the context KL to the inverse head's posterior")
+    r.add_argument("--sample", action="store_true",
+                   help="decode reparameterised samples of the latent policy (default: its means, "
+                        "for `policy eval --mean`)")
+    r.add_argument("--window-stride", type=int, default=4, metavar="S",
+                   help="use every S-th window offset when computing the training pairs")
+    r.set_defaults(func=run_ground)
+
 
 def _setup(args) -> None:
     if args.threads:
@@ -155,7 +174,8 @@ def _mapping_overrides(args) -> dict:
 
 
 def run_train(args) -> int:
-    from lpwm.policy.mapping import check_world_model, train_mapping
+    from lpwm.policy.mapping import train_mapping
+    from lpwm.policy.pairs import check_world_model
     from lpwm.train.checkpoint import CheckpointError, find_checkpoint, load_model
 
     _setup(args)
@@ -185,6 +205,29 @@ def run_train(args) -> int:
                 + (f"; particle probe {r.extra['val_particle_loss']:.4f}" if "val_particle_loss" in r.extra
                    else "") + ")")
     print(f"mapping network: {r.steps} steps, train {args.loss} {r.train_loss:.4f}{val}; policy in {args.out}")
+    return 0
+
+
+def run_ground(args) -> int:
+    from lpwm.policy.grounding import ground_latent_policy
+
+    _setup(args)
+    if not args.data.is_dir():
+        raise ValueError(f"--data {args.data}: no such folder")
+    if args.loss != "l1":
+        raise ValueError("--loss: grounding uses the policy's own mapping loss; leave it at l1")
+    r = ground_latent_policy(args.policy, args.data, args.out, steps=args.steps,
+                             batch_size=args.batch_size, lr=args.lr, kl_weight=args.kl_weight,
+                             sample=args.sample, weight_decay=args.weight_decay, split=args.split,
+                             val_split=args.val_split or None, window_stride=args.window_stride,
+                             seed=args.seed, device=args.device, ckpt_every=args.ckpt_every,
+                             progress=not args.no_progress, overwrite=args.overwrite)
+    x = r.extra
+    if "val_means" in x:
+        print(f"latent policy, val action error through the mapping: means {x['before_means']:.4f} -> "
+              f"{x['val_means']:.4f}, samples {x['before_samples']:.4f} -> {x['val_samples']:.4f} "
+              f"(context KL {x['before_kl']:.4f} -> {x['val_kl']:.4f})")
+    print(f"grounding: {r.steps} steps, train loss {r.train_loss:.4f}; policy in {args.out}")
     return 0
 
 

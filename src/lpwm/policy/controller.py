@@ -31,9 +31,9 @@ from typing import Optional
 import numpy as np
 import torch
 
-from lpwm.policy.mapping import (STATE_KEYS, check_world_model, encode_states, goal_images_of,
-                                 images_of, inverse_latent_actions, particle_changes, particle_state,
-                                 view_major)
+from lpwm.policy.pairs import (STATE_KEYS, check_world_model, encode_states, goal_images_of,
+                                images_of, inverse_latent_actions, particle_changes, particle_state,
+                                view_major)
 
 
 LATENTS = ("inverse", "policy", "particles")  # what the controller maps to actions

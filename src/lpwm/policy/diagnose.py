@@ -40,8 +40,8 @@ from tqdm import tqdm
 
 from lpwm.policy.controller import LATENTS, rollout_actions
 from lpwm.policy.loop import action_errors, action_loss
-from lpwm.policy.mapping import (check_world_model, encode_states, goal_images_of, images_of,
-                                 policy_episodes)
+from lpwm.policy.pairs import (check_world_model, encode_states, goal_images_of, images_of,
+                               policy_episodes)
 
 SOURCES = ("real", "imagined, true latent actions", "imagined, latent policy samples",
            "imagined, latent policy samples (oracle best)", "imagined, latent policy means")

@@ -20,7 +20,6 @@ A policy has `reset(goal, seed)` (goal uint8 [V, H, W, 3]) and `act(obs) -> acti
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path

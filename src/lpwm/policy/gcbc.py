@@ -23,7 +23,7 @@ from torch import nn
 
 from lpwm.nn.cnn import ConvBlock
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
-from lpwm.policy.mapping import goal_images_of
+from lpwm.policy.pairs import goal_images_of
 from lpwm.policy.store import check_new_folder, load_policy, save_policy
 
 

@@ -14,7 +14,8 @@ background). The mapping network m_w
 4. regresses the global action from the [ACT] output: a_hat_t = m_w([z_c^t, ACT])_{M+1, t},
 
 trained with the L1 loss ||a_t - a_hat_t||_1 on (video, action) pairs. With V camera views the
-V*(M+1) latent actions of a timestep are one token set (views major), plus [ACT].
+V*(M+1) latent actions of a timestep are one token set (views major), plus [ACT]. The pairs it
+learns from come from `lpwm.policy.pairs.latent_action_pairs`.
 
     world, cfg = load_model("runs/pusher")                       # frozen goal-conditioned LPWM
     result = train_mapping(world, cfg, "data/pusher", "policies/pusher", steps=2000)
@@ -26,17 +27,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
-import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.transformer import Attention, Mlp
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
+from lpwm.policy.pairs import STATE_DIM, latent_action_pairs
 from lpwm.policy.store import PolicyError, check_new_folder, load_policy, save_policy
-
-STATE_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")  # ContextModule order
 
 
 # ------------------------------------------------------------------------------------- network
@@ -136,204 +134,6 @@ class MappingNetwork(nn.Module):
         for block in self.blocks:
             x = block(x)
         return self.head(self.norm(x[:, -1])).view(b, t, -1)
-
-
-# ------------------------------------------------------------------------- frozen LPWM helpers
-
-
-def check_world_model(model) -> None:
-    """Refuse world models whose latent actions cannot stand in for real actions."""
-    w = model.cfg.world
-    if not getattr(model, "dynamic", False):
-        raise ValueError("the checkpoint is a single-image DLP (model.world.horizon=1): it has no "
-                         "latent actions; train an LPWM (horizon > 1)")
-    if w.action_dim > 0:
-        raise ValueError(
-            f"the world model is action-conditioned (model.world.action_dim={w.action_dim}): its "
-            "latent actions are inferred with the true actions as input, which the controller "
-            "does not have. Train the LPWM without action conditioning (action_dim=0, as the "
-            "reference's panda/ogbench configs: action_condition=false) and with "
-            "model.world.goal_condition=true")
-
-
-def view_major(z: torch.Tensor, n_views: int) -> torch.Tensor:
-    """Latent actions [B*V, T, M+1, d] (views folded into the batch, view inner) ->
-    [B, T, V*(M+1), d] (one token set per timestep, views major)."""
-    bv, t, n, d = z.shape
-    return z.view(bv // n_views, n_views, t, n, d).transpose(1, 2).reshape(bv // n_views, t, n_views * n, d)
-
-
-def images_of(frames: np.ndarray | torch.Tensor, device) -> torch.Tensor:
-    """uint8 [B, F, V, H, W, 3] -> float [B*V, F, 3, H, W] in [0, 1] (the model's layout)."""
-    x = torch.as_tensor(np.asarray(frames) if not isinstance(frames, torch.Tensor) else frames)
-    x = x.to(device).permute(0, 2, 1, 5, 3, 4).float() / 255.0  # [B, V, F, 3, H, W]
-    return x.flatten(0, 1)
-
-
-def goal_images_of(goal: np.ndarray | torch.Tensor, device) -> torch.Tensor:
-    """uint8 [B, V, H, W, 3] -> float [B*V, 3, H, W] in [0, 1]."""
-    g = torch.as_tensor(np.asarray(goal) if not isinstance(goal, torch.Tensor) else goal)
-    return (g.to(device).permute(0, 1, 4, 2, 3).float() / 255.0).flatten(0, 1)
-
-
-@torch.no_grad()
-def encode_states(model, x: torch.Tensor, chunk: int = 64) -> dict[str, torch.Tensor]:
-    """Posterior means of frames x [B*V, F, 3, H, W] -> {key: [B*V, F, ...]} (STATE_KEYS),
-    encoded `chunk` frames at a time (frames are encoded independently)."""
-    parts = [model.encode(x[:, s:s + chunk], deterministic=True) for s in range(0, x.shape[1], chunk)]
-    return {k: torch.cat([getattr(p, k) for p in parts], 1) for k in STATE_KEYS}
-
-
-def policy_episodes(model, data_dir, split: str, why_actions: str):
-    """(EpisodeDataset, split info) of a split that fits the world model: it has episodes,
-    actions (ValueError ending with `why_actions` otherwise), goal images when the model is
-    goal-conditioned, and the model's number of views."""
-    from lpwm.data.dataset import EpisodeDataset
-    from lpwm.data.format import split_info
-
-    episodes = EpisodeDataset(data_dir, split)
-    if len(episodes) == 0:
-        raise ValueError(f"{data_dir}: split {split!r} has no episodes")
-    info = split_info(data_dir, split)
-    cond = info["conditioning"]
-    if not cond["actions"]:
-        raise ValueError(f"{data_dir}: split {split!r} has no actions; {why_actions}")
-    if model.cfg.world.goal_condition and not cond["goal"]:
-        raise ValueError(f"{data_dir}: split {split!r} has no goal images, but the world model is "
-                         "goal-conditioned")
-    if int(info["views"]) != model.cfg.particles.n_views:
-        raise ValueError(f"{data_dir} has {info['views']} view(s); the world model expects "
-                         f"{model.cfg.particles.n_views}")
-    return episodes, info
-
-
-@torch.no_grad()
-def inverse_latent_actions(model, states: dict[str, torch.Tensor],
-                           goal_proj: Optional[torch.Tensor] = None, first: int = 0) -> torch.Tensor:
-    """Latent inverse-dynamics means of the transitions first..F-2 of a particle sequence.
-
-    states: {key: [B*V, F, ...]} (STATE_KEYS); goal_proj [B*V, 1, M+1, D] or None. The latent
-    action of n -> n+1 is the posterior head's output at frame n+1 of the window of the last
-    <= T+1 frames ending there (the reference's sliding window; one causal pass when F <= T+1).
-    Returns [B*V, F-1-first, M+1, d_c].
-    """
-    T = model.cfg.world.horizon
-    F = states["z_pos"].shape[1]
-    if F <= T + 1:
-        return model.context(*(states[k] for k in STATE_KEYS), goal_proj=goal_proj).post_mu[:, first + 1:]
-    out = []
-    for n in range(first, F - 1):
-        lo = max(0, n + 1 - T)
-        c = model.context(*(states[k][:, lo:n + 2] for k in STATE_KEYS), goal_proj=goal_proj)
-        out.append(c.post_mu[:, -1:])
-    return torch.cat(out, 1)
-
-
-# ------------------------------------------------------------------------- training data
-
-
-@torch.no_grad()
-def latent_action_pairs(model, data_dir, split: str = "train", window_stride: int = 1,
-                        batch_windows: int = 64, device="cpu", progress: bool = True,
-                        max_gb: float = 4.0, latents: str = "inverse",
-                        particles: bool = False, state: bool = False) -> dict[str, torch.Tensor]:
-    """(latent action, action) pairs of a split, from the frozen LPWM.
-
-    Each episode is encoded once (posterior means); the context module then runs on every
-    window of T+1 frames (offsets 0, s, 2s, ... with s = `window_stride`) with the episode's
-    goal, and each transition t -> t+1 of a window whose frame t+1 is real gives one pair.
-    latents: "inverse" (the inverse head's means, what the mapping network learns from),
-    "policy" (the latent policy's means p(z_c^t | z^<=t, goal), which see frames <= t only:
-    how well the mapping decodes them measures the controller's proposals offline), or "both"
-    (the inverse latents as "z" and the policy's as "z_policy", from the same pass).
-    particles: also return "particles" float [S, V*M, 6], the encoder's view of each pair's
-    transition per particle (`particle_changes`), for the particle probe of `train_mapping`.
-    state: also return "state" float [S, V*(M+1), 3], the particle states at t of each pair
-    (`particle_state`), for a mapping network with `state_dim=3`.
-    Returns {"z": float [S, V*(M+1), d_c], "actions": float [S, A]} on the CPU.
-    """
-    if latents not in ("inverse", "policy", "both"):
-        raise ValueError(f"latents={latents!r}: expected 'inverse', 'policy' or 'both'")
-    check_world_model(model)
-    T = model.cfg.world.horizon
-    episodes, info = policy_episodes(model, data_dir, split, "the mapping network learns from "
-                                                              "(video, action) pairs")
-    V = int(info["views"])
-    n_tok = V * (model.cfg.particles.n_particles + 1)
-    est = sum(max(int(L) - T, 1) for L in episodes.lengths) / window_stride * T
-    per_pair = n_tok * model.cfg.world.context_dim * (2 if latents == "both" else 1)
-    if particles:
-        per_pair += V * model.cfg.particles.n_particles * 6
-    if state:
-        per_pair += n_tok * STATE_DIM
-    est_gb = est * per_pair * 4 / 1e9
-    if est_gb > max_gb:
-        raise ValueError(f"about {est_gb:.1f} GB of latent actions for split {split!r} (more than "
-                         f"{max_gb} GB); raise --window-stride")
-    zs, zps, parts, sts, acts = [], [], [], [], []
-    for e in tqdm(range(len(episodes)), desc=f"latent actions ({split})", disable=not progress,
-                  dynamic_ncols=True):
-        item = episodes[e]
-        L = len(item["frames"])
-        real = int(item["valid"].sum())
-        states = encode_states(model, images_of(item["frames"][None], device))  # [V, L, ...]
-        gp = (model.goal_projection(goal_images_of(item["goal"][None], device))
-              if model.cfg.world.goal_condition else None)
-        W = min(T + 1, L)
-        offsets = [o for o in range(0, L - W + 1, window_stride) if o < real - 1]
-        actions = torch.from_numpy(item["actions"]).float()
-        valid = torch.from_numpy(item["valid"])
-        for s in range(0, len(offsets), batch_windows):
-            offs = offsets[s:s + batch_windows]
-            win = {k: torch.stack([v[:, o:o + W] for o in offs]).flatten(0, 1) for k, v in states.items()}
-            g = gp.repeat(len(offs), 1, 1, 1) if gp is not None else None
-            # W <= T+1: one causal pass gives both heads (as in `inverse_latent_actions`); the
-            # posterior at frame t+1 and the prior at frame t are the latent action of t -> t+1
-            c = model.context(*(win[k] for k in STATE_KEYS), goal_proj=g)
-            m = torch.stack([valid[o + 1:o + W] for o in offs])
-            if latents != "policy":
-                zs.append(view_major(c.post_mu[:, 1:], V).cpu()[m])  # [n, W-1, N, d_c] -> [s, N, d_c]
-            if latents != "inverse":
-                zps.append(view_major(c.prior_mu[:, :-1], V).cpu()[m])
-            if particles:
-                parts.append(view_major(particle_changes(win["z_pos"], win["z_transp"]), V).cpu()[m])
-            if state:
-                sts.append(view_major(particle_state(win["z_pos"][:, :-1], win["z_transp"][:, :-1]), V).cpu()[m])
-            acts.append(torch.stack([actions[o:o + W - 1] for o in offs])[m])
-    if not acts:
-        raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")
-    if latents == "policy":
-        out = {"z": torch.cat(zps), "actions": torch.cat(acts)}
-    else:
-        out = {"z": torch.cat(zs), "actions": torch.cat(acts)}
-        if latents == "both":
-            out["z_policy"] = torch.cat(zps)
-    if particles:
-        out["particles"] = torch.cat(parts)
-    if state:
-        out["state"] = torch.cat(sts)
-    return out
-
-
-def particle_changes(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
-    """What the particle encoder shows of each transition, per particle: pos [B, F, M, 2] and
-    transp [B, F, M, 1] (posterior means) -> [B, F-1, M, 6] = (position at t, its change to
-    t+1, transparency at t and at t+1). Input of the particle probe (`train_mapping`)."""
-    return torch.cat([pos[:, :-1], pos[:, 1:] - pos[:, :-1], transp[:, :-1], transp[:, 1:]], -1)
-
-
-STATE_DIM = 3  # values per token of `particle_state`
-
-
-def particle_state(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
-    """The particle state a state-aware mapping network sees beside each latent action:
-    pos [B, F, M, 2] and transp [B, F, M, 1] -> [B, F, M+1, 3] = (position, transparency) per
-    particle and zeros for the background token (last, as in the latent actions). Where a
-    latent action says that a particle switches on or moves, the state says where it is:
-    the two together locate the motion that the latent action alone leaves ambiguous
-    (docs/policy.md, "Measured")."""
-    x = torch.cat([pos, transp], -1)
-    return torch.cat([x, x.new_zeros(*x.shape[:-2], 1, x.shape[-1])], -2)
 
 
 # ------------------------------------------------------------------------------ training

@@ -1,0 +1,177 @@
+"""Action-grounded latent policy (not in the paper): fine-tune the latent policy's head of a
+trained LPWM so that its latent actions decode, through the policy's frozen mapping network, to
+the expert's actions.
+
+Why. The controller of the paper (`lpwm.policy.controller`) samples latent actions from the
+latent policy p(z_c^t | z^<=t, goal), imagines with them and maps the re-inferred latent actions
+to actions. The latent policy is trained inside the world model's ELBO only, by the KL to the
+inverse head's posterior. On the pusher this prior keeps what is common to all moves and loses
+which way the stick goes: its means decode no better than a constant action (`lpwm policy
+diagnose`, rows "latent policy means/samples"; docs/policy.md).
+
+What. Everything but the prior head stays frozen: encoder, dynamics, the context backbone and the
+inverse head (so the mapping network's inputs do not change) and the mapping network. The
+prior head (the Linear that reads the backbone's token h_t and gives the mean and log-variance
+of z_c^t per particle) is trained on the (video, action) pairs of the mapping network with
+
+    loss = ||a_t - mapping(z, s_t)||_1 + kl_weight * mean_tokens KL(q(z_c^t | z^<=t+1) || p(z_c^t | z^<=t))
+
+where z = the prior mean (default; the controller then runs with `--mean`) or z ~ p
+(reparameterised, `sample=True`), s_t the particle states of a
+state-aware mapping, and KL the world model's own context KL (summed over d_c, averaged over
+tokens), which keeps the proposals where the dynamics and the inverse head were trained. The
+result is a policy folder like the input one whose world weights carry the new prior head; the
+controller, `policy eval` and `diagnose` use it unchanged.
+"""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
+from lpwm.policy.mapping import load_lpwm_policy
+from lpwm.policy.pairs import latent_action_pairs
+from lpwm.policy.store import check_new_folder, load_policy, save_policy
+
+
+def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor,
+                logvar_p: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu_q, e^logvar_q) || N(mu_p, e^logvar_p)) of diagonal Gaussians, summed over the
+    last axis: [...]."""
+    return 0.5 * (logvar_p - logvar_q + (logvar_q.exp() + (mu_q - mu_p).pow(2)) / logvar_p.exp()
+                  - 1.0).sum(-1)
+
+
+class PriorObjective:
+    """The grounding loss of a prior head on cached pairs (module docstring).
+
+    pairs: `latent_action_pairs(..., prior_inputs=True)` ("h" [S, N, D], "z"/"z_logvar"
+    [S, N, d_c], "actions" [S, A], "state" [S, N, 3] for a state-aware mapping)."""
+
+    def __init__(self, head: torch.nn.Module, mapping, kl_weight: float, loss: str = "l1"):
+        self.head, self.mapping, self.kl_weight, self.loss = head, mapping, kl_weight, loss
+
+    def proposals(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prior mean and log-variance [S, N, d_c] of backbone tokens h [S, N, D]."""
+        mu, logvar = self.head(h).chunk(2, dim=-1)
+        return mu, logvar
+
+    def decode(self, z: torch.Tensor, state: Optional[torch.Tensor]) -> torch.Tensor:
+        """Actions [S, A] of latent actions z [S, N, d_c] through the mapping network."""
+        return self.mapping(z[:, None], None if state is None else state[:, None])[:, 0]
+
+    def __call__(self, batch: dict, sample: bool = True,
+                 gen: Optional[torch.Generator] = None) -> tuple[torch.Tensor, dict[str, float]]:
+        mu, logvar = self.proposals(batch["h"])
+        z = mu
+        if sample:
+            eps = torch.randn(mu.shape, generator=gen, device="cpu").to(mu.device)
+            z = mu + (0.5 * logvar).exp() * eps
+        state = batch.get("state") if self.mapping.cfg.state_dim else None
+        act = action_loss(self.decode(z, state), batch["actions"], kind=self.loss)
+        kl = gaussian_kl(batch["z"], batch["z_logvar"], mu, logvar).mean()
+        return act + self.kl_weight * kl, {"action": act.item(), "kl": kl.item()}
+
+
+def _subset(pairs: dict, idx: torch.Tensor, dev) -> dict:
+    return {k: v[idx].to(dev) for k, v in pairs.items() if k in ("h", "z", "z_logvar", "actions", "state")}
+
+
+@torch.no_grad()
+def evaluate_prior(objective: PriorObjective, pairs: dict, dev, seed: int = 0,
+                   chunk: int = 2048) -> dict[str, float]:
+    """Mean over `pairs` of the action error of the prior's means ("means") and of one sample
+    per pair ("samples"), and of the context KL ("kl")."""
+    objective.head.eval()
+    gen = torch.Generator().manual_seed(seed)
+    tot = {"means": 0.0, "samples": 0.0, "kl": 0.0}
+    for s in range(0, len(pairs["h"]), chunk):
+        b = _subset(pairs, torch.arange(s, min(s + chunk, len(pairs["h"]))), dev)
+        n = len(b["h"])
+        _, m = objective(b, sample=False)
+        _, r = objective(b, sample=True, gen=gen)
+        tot["means"] += m["action"] * n
+        tot["samples"] += r["action"] * n
+        tot["kl"] += m["kl"] * n
+    return {k: v / len(pairs["h"]) for k, v in tot.items()}
+
+
+def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size: int = 128,
+                         lr: float = 3e-3, kl_weight: float = 0.1, sample: bool = False,
+                         weight_decay: float = 0.0,
+                         split: str = "train", val_split: Optional[str] = "val",
+                         window_stride: int = 4, seed: int = 0, device="auto",
+                         ckpt_every: int = 500, progress: bool = True,
+                         overwrite: bool = False) -> FitResult:
+    """Fine-tune the prior head of the LPWM policy folder `policy` on `data_dir` and write the
+    grounded policy to `out` (module docstring). Returns the `FitResult`, whose `extra` holds
+    the validation errors before ("before_*") and after grounding."""
+    if Path(out).resolve() == Path(policy).resolve():
+        raise ValueError(f"--out {out} is the input policy; write the grounded policy elsewhere")
+    out = check_new_folder(out, overwrite)
+    if kl_weight < 0:
+        raise ValueError(f"kl_weight={kl_weight}: must be >= 0")
+    dev = resolve_device(device)
+    torch.manual_seed(seed)
+    world, mapping, meta = load_lpwm_policy(policy, device=dev)
+    _, weights = load_policy(policy, kind="lpwm", device="cpu")
+    for p in list(world.parameters()) + list(mapping.parameters()):
+        p.requires_grad_(False)
+    state = bool(mapping.cfg.state_dim)
+    kw = dict(device=dev, progress=progress, state=state, prior_inputs=True)
+    train = latent_action_pairs(world, data_dir, split, window_stride, **kw)
+    val = None
+    if val_split:
+        try:
+            val = latent_action_pairs(world, data_dir, val_split, window_stride, **kw)
+        except (FileNotFoundError, ValueError, KeyError) as e:
+            print(f"no validation ({e})")
+    loss_kind = meta["optim"]["loss"]
+    head = copy.deepcopy(world.context.prior_head).to(dev)
+    for p in head.parameters():
+        p.requires_grad_(True)
+    objective = PriorObjective(head, mapping, kl_weight, loss_kind)
+    extra: dict = {}
+    if val is not None:
+        before = evaluate_prior(PriorObjective(world.context.prior_head, mapping, kl_weight, loss_kind),
+                                val, dev, seed)
+        extra.update({f"before_{k}": v for k, v in before.items()})
+        print(f"latent policy before grounding: val {loss_kind} means {before['means']:.4f}, samples "
+              f"{before['samples']:.4f}, context KL {before['kl']:.4f}", flush=True)
+    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
+    gen = torch.Generator().manual_seed(seed)
+
+    def step_fn(step: int) -> float:
+        head.train()
+        idx = torch.randint(0, len(train["h"]), (batch_size,), generator=gen)
+        loss, _ = objective(_subset(train, idx, dev), sample=sample, gen=gen)
+        return optimizer_step(opt, loss)
+
+    def val_fn() -> Optional[float]:
+        if val is None:
+            return None
+        r = evaluate_prior(objective, val, dev, seed)
+        extra.update(val_means=r["means"], val_samples=r["samples"], val_kl=r["kl"])
+        return r["samples" if sample else "means"] + kl_weight * r["kl"]
+
+    prefix = "context.prior_head."
+    grounded = {**meta, "grounding": {
+        "from": str(Path(policy).resolve()), "data": str(Path(data_dir).resolve()),
+        "split": split, "val_split": val_split, "pairs": len(train["h"]),
+        "window_stride": window_stride, "steps": steps, "batch_size": batch_size, "lr": lr,
+        "kl_weight": kl_weight, "sample": sample, "weight_decay": weight_decay, "seed": seed}}
+
+    def save_fn(step: int, record: dict) -> None:
+        world_sd = dict(weights["world"])
+        for k, v in head.state_dict().items():
+            world_sd[prefix + k] = v
+        new = {**weights, "world": world_sd}
+        save_policy(out, "lpwm", new, dict(grounded, grounding_train={**record, **extra}))
+
+    result = fit(step_fn, steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=ckpt_every,
+                 progress=progress, desc="grounding")
+    result.extra = dict(extra)
+    return result
