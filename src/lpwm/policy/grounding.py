@@ -118,6 +118,10 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
     torch.manual_seed(seed)
     world, mapping, meta = load_lpwm_policy(policy, device=dev)
     _, weights = load_policy(policy, kind="lpwm", device="cpu")
+    if world.cfg.world.ctx_pool != "none":
+        raise ValueError(f"{policy}: the world model has one global latent action per frame "
+                         f"(model.world.ctx_pool={world.cfg.world.ctx_pool}); grounding fine-tunes "
+                         "the per-particle latent policy head (ctx_pool=none)")
     for p in list(world.parameters()) + list(mapping.parameters()):
         p.requires_grad_(False)
     state = bool(mapping.cfg.state_dim)
