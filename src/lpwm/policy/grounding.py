@@ -65,6 +65,8 @@ class PriorObjective:
 
     def __call__(self, batch: dict, sample: bool = True,
                  gen: Optional[torch.Generator] = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """(loss, {"action": its action error, "kl": its mean context KL}) on a batch of pairs;
+        sample: decode one reparameterised sample per pair (drawn with `gen`), else the means."""
         mu, logvar = self.proposals(batch["h"])
         z = mu
         if sample:
