@@ -183,7 +183,8 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
     err = action_errors(a[idx], truths, kind=loss).mean(-1)  # [n, W]
     rows["random plans (oracle best)"] = float(err.min(0).values.mean())
     rows.update({name: total / count for name, total in sums.items()})
-    order = ["constant", "previous action", "GCBC", "random plans (oracle best)"] + [s + tag for tag in ("", " (particle probe)") for s in SOURCES]
+    order = (["constant", "previous action", "GCBC", "random plans (oracle best)"]
+             + [s + tag for tag in ("", " (particle probe)") for s in SOURCES])
     rows = {name: rows[name] for name in order if name in rows}
     settings = {"horizon": k, "history": history, "samples": samples, "every": every,
                 "episodes": n_ep, "split": split, "loss": loss, "seed": seed,

@@ -32,7 +32,7 @@ from typing import Optional
 import torch
 
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
-from lpwm.policy.mapping import load_lpwm_policy
+from lpwm.policy.mapping import lpwm_policy_from
 from lpwm.policy.pairs import latent_action_pairs
 from lpwm.policy.store import check_new_folder, load_policy, save_policy
 
@@ -118,8 +118,8 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
         raise ValueError(f"kl_weight={kl_weight}: must be >= 0")
     dev = resolve_device(device)
     torch.manual_seed(seed)
-    world, mapping, meta = load_lpwm_policy(policy, device=dev)
-    _, weights = load_policy(policy, kind="lpwm", device="cpu")
+    meta, weights = load_policy(policy, kind="lpwm", device="cpu")  # the CPU copy is saved back
+    world, mapping, _ = lpwm_policy_from(meta, weights, dev)
     if world.cfg.world.ctx_pool != "none":
         raise ValueError(f"{policy}: the world model has one global latent action per frame "
                          f"(model.world.ctx_pool={world.cfg.world.ctx_pool}); grounding fine-tunes "

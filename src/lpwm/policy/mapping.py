@@ -283,10 +283,15 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
 
 def load_lpwm_policy(folder, device="cpu"):
     """(world model, mapping network, policy.json) of an "lpwm" policy folder, in eval mode."""
+    meta, weights = load_policy(folder, kind="lpwm", device=device)
+    return lpwm_policy_from(meta, weights, device)
+
+
+def lpwm_policy_from(meta: dict, weights: dict, device="cpu"):
+    """`load_lpwm_policy` on an already loaded (policy.json, weights) pair of `load_policy`."""
     from lpwm.config import LpwmConfig
     from lpwm.world_model import build_model
 
-    meta, weights = load_policy(folder, kind="lpwm", device=device)
     world_cfg = LpwmConfig.from_dict(meta["world"]["config"])
     world = build_model(world_cfg.model)
     world.load_state_dict(weights["world"])
