@@ -21,12 +21,24 @@ With `--target actions` the same MLP regresses the expert's action itself from t
 decoded by a mapping could give from this state. Compare it with GCBC's validation loss, which
 reads the same observations and goals as images.
 
-    python scripts/latent_policy_probe.py POLICY --data DIR [--steps 4000] [--stride 2] [--target actions]
+With `--target state` (data with ground-truth `states`, as `lpwm data make pusher` writes) it
+regresses the simulator state at t instead and prints the mean absolute error of every state
+field next to that field's spread: how precisely the particles locate the objects. Every run
+first prints how many particles are on (transparency > 0.5) per frame.
+
+Collecting the transitions is the slow part (minutes per thousand episodes on a CPU);
+`--cache FILE` saves them on the first run and reloads them on later ones (checked against the
+policy, data, stride and episodes it was made with).
+
+    python scripts/latent_policy_probe.py POLICY --data DIR [--steps 4000] [--stride 2] \
+        [--target latents|actions|state] [--cache FILE]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from pathlib import Path
 from typing import Optional
 
 import torch
@@ -60,12 +72,13 @@ def transitions(model, data_dir, split: str, stride: int = 1, max_episodes: Opti
                 progress: bool = True) -> dict[str, torch.Tensor]:
     """Per transition t -> t+1 into a real frame (every `stride`-th t of each episode), one view:
     "x" [S, M, 9 + 2 d_feat] probe input, "z" / "z_policy" [S, M+1, d_c] inverse latents and latent policy
-    means, "state" [S, M+1, 3] (`particle_state` at t), "actions" [S, A]."""
+    means, "state" [S, M+1, 3] (`particle_state` at t), "actions" [S, A]; where the data has
+    ground-truth object states, "sim_state" [S, N*F] (the data's `states` at t, flattened)."""
     if model.cfg.particles.n_views != 1:
         raise ValueError("latent_policy_probe handles single-view models only")
     eps, _ = policy_episodes(model, data_dir, split, "the probe compares decoded actions with them")
     n_ep = len(eps) if max_episodes is None else min(len(eps), int(max_episodes))
-    out: dict[str, list] = {k: [] for k in ("x", "z", "z_policy", "state", "actions")}
+    out: dict[str, list] = {k: [] for k in ("x", "z", "z_policy", "state", "actions", "sim_state")}
     for e in tqdm(range(n_ep), desc=f"transitions ({split})", disable=not progress, dynamic_ncols=True):
         item = eps[e]
         real = int(item["valid"].sum())
@@ -87,9 +100,41 @@ def transitions(model, data_dir, split: str, stride: int = 1, max_episodes: Opti
         out["z_policy"].append(zp[t])
         out["state"].append(particle_state(pos[None], tr[None])[0, t])
         out["actions"].append(torch.from_numpy(item["actions"][:real - 1]).float()[t])
+        if "states" in item:
+            out["sim_state"].append(torch.from_numpy(item["states"][:real - 1]).float().flatten(1)[t])
     if not out["z"]:
         raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")
-    return {k: torch.cat(v) for k, v in out.items()}
+    return {k: torch.cat(v) for k, v in out.items() if v}
+
+
+def active_histogram(x: torch.Tensor, threshold: float = 0.5) -> dict[int, float]:
+    """Fraction of transitions with n particles on (transparency > threshold) at t, per n,
+    from probe inputs x [S, M, 9 + 2 d_feat] (transparency at index 2)."""
+    n = (x[..., 2] > threshold).sum(-1)
+    return {int(k): float((n == k).float().mean()) for k in torch.unique(n)}
+
+
+def cached_transitions(world, policy: str, data: str, stride: int, episodes: Optional[int],
+                       cache: Optional[str]) -> tuple[dict, dict]:
+    """(train, val) transitions; with `cache`, loaded from that file when it was written for the
+    same policy, data, stride and episodes (ValueError naming the difference otherwise), else
+    collected and saved there (atomically)."""
+    key = {"policy": str(Path(policy).resolve()), "data": str(Path(data).resolve()),
+           "stride": int(stride), "episodes": episodes}
+    if cache is not None and Path(cache).exists():
+        blob = torch.load(cache, map_location="cpu", weights_only=True)
+        for k, v in key.items():
+            if blob["key"].get(k) != v:
+                raise ValueError(f"--cache {cache}: made with {k}={blob['key'].get(k)!r}, this run has "
+                                 f"{k}={v!r}; use another cache file or delete this one")
+        return blob["train"], blob["val"]
+    train = transitions(world, data, "train", stride, episodes)
+    val = transitions(world, data, "val", 1, episodes)
+    if cache is not None:
+        tmp = f"{cache}.tmp{os.getpid()}"
+        torch.save({"key": key, "train": train, "val": val}, tmp)
+        os.replace(tmp, cache)
+    return train, val
 
 
 def decoded_error(mapping, z: torch.Tensor, pairs: dict, loss: str) -> float:
@@ -99,12 +144,54 @@ def decoded_error(mapping, z: torch.Tensor, pairs: dict, loss: str) -> float:
         return float(action_loss(mapping(z[:, None], state)[:, 0], pairs["actions"], kind=loss))
 
 
+TARGETS = ("latents", "actions", "state")
+
+
+def state_probe(train: dict, val: dict, steps: int, seed: int = 0, every: int = 500,
+                log=print) -> list[dict]:
+    """The probe's MLP regressing the data's ground-truth state at t ("sim_state") with an L1 loss;
+    logs and returns the validation mean absolute error per state column that varies
+    ({"step", "state_error": [C], "columns": [C] indices, "spread": [C] mean absolute deviations})."""
+    if "sim_state" not in train or "sim_state" not in val:
+        raise ValueError("--target state needs ground-truth states in the data (the `states` of its "
+                         "episodes, as `lpwm data make pusher` writes them)")
+    torch.manual_seed(seed)
+    mu, sd = train["x"].mean(0), train["x"].std(0).clamp_min(0.05)
+    x, xv = ((train["x"] - mu) / sd).flatten(1), ((val["x"] - mu) / sd).flatten(1)
+    cols = torch.nonzero(train["sim_state"].std(0) > 1e-6).flatten()
+    y, yv = train["sim_state"][:, cols], val["sim_state"][:, cols]
+    spread = (yv - yv.median(0).values).abs().mean(0)
+    net = nn.Sequential(nn.Linear(x.shape[1], 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
+                        nn.Linear(512, len(cols)))
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    log(f"state columns {cols.tolist()}: mean absolute deviation from the median (val) "
+        + " ".join(f"{float(v):.4f}" for v in spread))
+    records = []
+    for step in range(1, steps + 1):
+        idx = torch.randint(0, len(x), (256,), generator=gen)
+        err = (net(x[idx]) - y[idx]).abs().mean()
+        opt.zero_grad()
+        err.backward()
+        opt.step()
+        if step % every == 0 or step == steps:
+            with torch.no_grad():
+                e = (net(xv) - yv).abs().mean(0)
+            rec = {"step": step, "state_error": e.tolist(), "columns": cols.tolist(), "spread": spread.tolist()}
+            log(f"step {step}: MLP mean absolute state error " + " ".join(f"{float(v):.4f}" for v in e))
+            records.append(rec)
+    return records
+
+
 def run_probe(mapping, train: dict, val: dict, steps: int, loss: str = "l1", seed: int = 0,
               every: int = 500, log=print, target: str = "latents") -> list[dict]:
     """Train the MLP probe and log the table rows; returns one record per evaluation
-    ({"step", "latent_mse", "action_error"}; no "latent_mse" with target "actions")."""
-    if target not in ("latents", "actions"):
-        raise ValueError(f"target={target!r}: expected 'latents' or 'actions'")
+    ({"step", "latent_mse", "action_error"}; no "latent_mse" with target "actions"; target
+    "state": `state_probe`'s records)."""
+    if target not in TARGETS:
+        raise ValueError(f"target={target!r}: expected one of {', '.join(TARGETS)}")
+    if target == "state":
+        return state_probe(train, val, steps, seed, every, log)
     torch.manual_seed(seed)
     mu, sd = train["x"].mean(0), train["x"].std(0).clamp_min(0.05)
     x, xv = ((train["x"] - mu) / sd).flatten(1), ((val["x"] - mu) / sd).flatten(1)
@@ -151,16 +238,18 @@ def main(argv=None) -> int:
     ap.add_argument("--stride", type=int, default=2, help="every S-th training transition")
     ap.add_argument("--episodes", type=int, help="at most N episodes per split")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--target", choices=("latents", "actions"), default="latents",
-                    help="what the MLP regresses: the inverse latents (decoded by the mapping) or "
-                         "the actions themselves (behaviour cloning from the particles)")
+    ap.add_argument("--target", choices=TARGETS, default="latents",
+                    help="what the MLP regresses: the inverse latents (decoded by the mapping), "
+                         "the actions themselves (behaviour cloning from the particles) or the "
+                         "data's ground-truth state at t (how precisely the particles locate the objects)")
+    ap.add_argument("--cache", help="transitions file: written on the first run, read on later ones")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     world, mapping, meta = load_lpwm_policy(args.policy)
     t0 = time.time()
-    train = transitions(world, args.data, "train", args.stride, args.episodes)
-    val = transitions(world, args.data, "val", 1, args.episodes)
+    train, val = cached_transitions(world, args.policy, args.data, args.stride, args.episodes, args.cache)
     print(f"{len(train['z'])} training / {len(val['z'])} validation transitions ({time.time() - t0:.0f} s)")
+    print("particles on per frame (val): " + ", ".join(f"{n}: {p:.1%}" for n, p in active_histogram(val["x"]).items()))
     run_probe(mapping, train, val, args.steps, meta["optim"]["loss"], args.seed, target=args.target)
     return 0
 

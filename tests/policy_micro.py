@@ -31,24 +31,26 @@ def micro_world(goal: bool = True, extra=()):
 
 
 def write_micro_dataset(root: Path) -> Path:
-    """A tiny dataset in `root`: 16x16 frames of a square moved by the actions, goals, one short
-    episode (train: 10, 10 (6 real) and 8 frames; val: 10 frames, 9 real)."""
+    """A tiny dataset in `root`: 16x16 frames of a square moved by the actions, its position as
+    ground-truth state, goals, one short episode (train: 10, 10 (6 real) and 8 frames; val: 10 frames, 9 real)."""
     rng = np.random.default_rng(0)
 
     def episode(L, real):
         frames = np.zeros((L, 1, SIZE, SIZE, 3), np.uint8)
+        states = np.zeros((L, 1, 2), np.float32)  # the square's corner (y, x), as simulator state
         actions = rng.uniform(-1, 1, (L, 2)).astype(np.float32)
         actions[real - 1:] = 0
         y, x = 6, 6
         for t in range(L):
             frames[t, 0, y:y + 4, x:x + 4] = (255, 60, 60)
+            states[t, 0] = (y, x)
             if t < real - 1:
                 y = int(np.clip(y + round(2 * actions[t, 1]), 0, SIZE - 4))
                 x = int(np.clip(x + round(2 * actions[t, 0]), 0, SIZE - 4))
         for t in range(real, L):
             frames[t] = frames[real - 1]
         return Episode(frames=frames, actions=actions, goal=frames[real - 1].copy(),
-                       done=done_from_length(L, real))
+                       done=done_from_length(L, real), states=states)
 
     write_dataset(root, {"train": [episode(10, 10), episode(10, 6), episode(8, 8)],
                          "val": [episode(10, 9)]})

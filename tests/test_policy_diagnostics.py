@@ -149,3 +149,46 @@ def test_latent_policy_probe_script_matches_the_training_pairs(dataset):
     assert recs[0]["action_error"] < 0.5 * const  # 8 transitions: the MLP fits them
     with pytest.raises(ValueError, match="target"):
         mod.run_probe(net, got, got, steps=1, target="z")
+
+
+def test_latent_policy_probe_state_target_histogram_and_cache(dataset, tmp_path, monkeypatch):
+    """--target state regresses the data's ground-truth states (those of the episode, at t); the
+    particle histogram counts transparencies; --cache reloads the same transitions and refuses
+    a file made with other settings."""
+    mod = load_script("latent_policy_probe")
+    world, _ = micro_world()
+    got = mod.transitions(world, dataset, "val", progress=False)
+    item = EpisodeDataset(dataset, "val")[0]
+    torch.testing.assert_close(got["sim_state"], torch.from_numpy(item["states"][:8]).flatten(1))
+    said = []
+    recs = mod.run_probe(None, got, got, steps=300, every=300, log=said.append, target="state")
+    spread = (got["sim_state"] - got["sim_state"].median(0).values).abs().mean(0)
+    assert recs[0]["columns"] == [0, 1] and recs[0]["spread"] == pytest.approx(spread.tolist(), rel=1e-5)
+    assert all(e < 0.5 * s for e, s in zip(recs[0]["state_error"], recs[0]["spread"]))  # it fits 8
+    assert "state error" in said[-1]
+    with pytest.raises(ValueError, match="ground-truth states"):
+        mod.run_probe(None, {k: v for k, v in got.items() if k != "sim_state"}, got, steps=1, target="state")
+
+    x = torch.zeros(4, 5, got["x"].shape[-1])
+    x[0, :2, 2] = 0.9
+    x[1, :2, 2] = 0.7
+    x[2, 0, 2] = 0.6
+    assert mod.active_histogram(x) == {0: 0.25, 1: 0.25, 2: 0.5}
+
+    cache = tmp_path / "trans.pt"
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    monkeypatch.setattr(mod, "transitions", lambda *a, **k: got)
+    first = mod.cached_transitions(world, policy, dataset, 2, None, str(cache))
+    assert cache.exists() and first[0] is got
+
+    def fail(*a, **k):
+        raise AssertionError("the cache should have been read")
+
+    monkeypatch.setattr(mod, "transitions", fail)
+    train, val = mod.cached_transitions(world, policy, dataset, 2, None, str(cache))
+    for k in got:
+        torch.testing.assert_close(train[k], got[k])
+        torch.testing.assert_close(val[k], got[k])
+    with pytest.raises(ValueError, match="stride=2"):
+        mod.cached_transitions(world, policy, dataset, 1, None, str(cache))
