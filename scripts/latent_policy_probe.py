@@ -13,7 +13,7 @@ the MLP and a constant action.
 
 If the MLP's predictions decode no better than a constant, what can be predicted of the latent
 actions from the state and goal carries none of the action, whatever the latent policy's
-capacity (docs/policy.md, "Measured"). Needs a policy trained with `lpwm policy train
+capacity (docs/policy-measured.md). Needs a policy trained with `lpwm policy train
 --with-state` or without; the mapping is used as it was trained.
 
 With `--target actions` the same MLP regresses the expert's action itself from the same input

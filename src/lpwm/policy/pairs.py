@@ -227,6 +227,6 @@ def particle_state(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
     particle and zeros for the background token (last, as in the latent actions). Where a
     latent action says that a particle switches on or moves, the state says where it is:
     the two together locate the motion that the latent action alone leaves ambiguous
-    (docs/policy.md, "Measured")."""
+    (docs/policy-measured.md)."""
     x = torch.cat([pos, transp], -1)
     return torch.cat([x, x.new_zeros(*x.shape[:-2], 1, x.shape[-1])], -2)
