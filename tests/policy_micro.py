@@ -32,7 +32,8 @@ def micro_world(goal: bool = True, extra=()):
 
 def write_micro_dataset(root: Path) -> Path:
     """A tiny dataset in `root`: 16x16 frames of a square moved by the actions, its position as
-    ground-truth state, goals, one short episode (train: 10, 10 (6 real) and 8 frames; val: 10 frames, 9 real)."""
+    ground-truth state, goals, one short episode (train: 10, 10 (6 real) and 8 frames; val: 10
+    frames, 9 real)."""
     rng = np.random.default_rng(0)
 
     def episode(L, real):

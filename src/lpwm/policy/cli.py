@@ -73,6 +73,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="no learned per-particle-index embedding (plain attention pooling)")
     t.add_argument("--window-stride", type=int, default=1, metavar="S",
                    help="use every S-th window offset when computing latent actions")
+    t.add_argument("--pairs-cache", metavar="DIR",
+                   help="folder caching the latent actions per world model, data and settings: "
+                        "later runs read them instead of encoding the data again")
     t.add_argument("--probe-particles", action="store_true",
                    help="also train the same network on the encoder's particle changes and report "
                         "its val loss (val_particle_loss): what the particles show of the action")
@@ -158,6 +161,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "for `policy eval --mean`)")
     r.add_argument("--window-stride", type=int, default=4, metavar="S",
                    help="use every S-th window offset when computing the training pairs")
+    r.add_argument("--pairs-cache", metavar="DIR",
+                   help="folder caching the pairs (as in `policy train --pairs-cache`)")
     r.set_defaults(func=run_ground)
 
 
@@ -197,7 +202,8 @@ def run_train(args) -> int:
                       ckpt_every=args.ckpt_every, progress=not args.no_progress,
                       overwrite=args.overwrite,
                       world_source={"checkpoint": str(Path(path).resolve())},
-                      probe_particles=args.probe_particles, with_state=args.with_state)
+                      probe_particles=args.probe_particles, with_state=args.with_state,
+                      pairs_cache=args.pairs_cache)
     val = f", val {r.val_loss:.4f}" if r.val_loss is not None else ""
     if "val_policy_loss" in r.extra:
         val += (f" (best constant action {r.extra['val_const_loss']:.4f}; on the latent policy's "
@@ -221,7 +227,8 @@ def run_ground(args) -> int:
                              sample=args.sample, weight_decay=args.weight_decay, split=args.split,
                              val_split=args.val_split or None, window_stride=args.window_stride,
                              seed=args.seed, device=args.device, ckpt_every=args.ckpt_every,
-                             progress=not args.no_progress, overwrite=args.overwrite)
+                             progress=not args.no_progress, overwrite=args.overwrite,
+                             pairs_cache=args.pairs_cache)
     x = r.extra
     if "val_means" in x:
         print(f"latent policy, val action error through the mapping: means {x['before_means']:.4f} -> "

@@ -33,7 +33,7 @@ import torch
 
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
 from lpwm.policy.mapping import lpwm_policy_from
-from lpwm.policy.pairs import latent_action_pairs
+from lpwm.policy.pairs_cache import cached_pairs
 from lpwm.policy.store import check_new_folder, load_policy, save_policy
 
 
@@ -107,10 +107,11 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
                          split: str = "train", val_split: Optional[str] = "val",
                          window_stride: int = 4, seed: int = 0, device="auto",
                          ckpt_every: int = 500, progress: bool = True,
-                         overwrite: bool = False) -> FitResult:
+                         overwrite: bool = False, pairs_cache: Optional[str] = None) -> FitResult:
     """Fine-tune the prior head of the LPWM policy folder `policy` on `data_dir` and write the
     grounded policy to `out` (module docstring). Returns the `FitResult`, whose `extra` holds
-    the validation errors before ("before_*") and after grounding."""
+    the validation errors before ("before_*") and after grounding. pairs_cache: a folder where
+    the pairs are read from or written to (`lpwm.policy.pairs_cache`)."""
     if Path(out).resolve() == Path(policy).resolve():
         raise ValueError(f"--out {out} is the input policy; write the grounded policy elsewhere")
     out = check_new_folder(out, overwrite)
@@ -128,11 +129,11 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
         p.requires_grad_(False)
     state = bool(mapping.cfg.state_dim)
     kw = dict(device=dev, progress=progress, state=state, prior_inputs=True)
-    train = latent_action_pairs(world, data_dir, split, window_stride, **kw)
+    train = cached_pairs(pairs_cache, world, data_dir, split, window_stride, **kw)
     val = None
     if val_split:
         try:
-            val = latent_action_pairs(world, data_dir, val_split, window_stride, **kw)
+            val = cached_pairs(pairs_cache, world, data_dir, val_split, window_stride, **kw)
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
     loss_kind = meta["optim"]["loss"]

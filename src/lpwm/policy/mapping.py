@@ -33,7 +33,8 @@ from torch import nn
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.transformer import Attention, Mlp
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
-from lpwm.policy.pairs import STATE_DIM, latent_action_pairs
+from lpwm.policy.pairs import STATE_DIM
+from lpwm.policy.pairs_cache import cached_pairs
 from lpwm.policy.store import PolicyError, check_new_folder, load_policy, save_policy
 
 
@@ -145,12 +146,13 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
                   window_stride: int = 1, seed: int = 0, device="auto", ckpt_every: int = 500,
                   progress: bool = True, overwrite: bool = False,
                   world_source: Optional[dict] = None, probe_particles: bool = False,
-                  with_state: bool = False) -> FitResult:
+                  with_state: bool = False, pairs_cache: Optional[str] = None) -> FitResult:
     """Train the mapping network on `data_dir` with the frozen LPWM `world` (config
     `world_cfg`, an LpwmConfig) and write the policy folder `out` (mapping + world weights).
 
     mapping: MappingConfig fields to override (dim, layers, heads, dropout, token_embed).
-    The latent actions of the data are computed once (`latent_action_pairs`), then `steps`
+    The latent actions of the data are computed once (`latent_action_pairs`; read from or
+    written to the folder `pairs_cache` when given, `lpwm.policy.pairs_cache`), then `steps`
     Adam steps on random batches of pairs; every `ckpt_every` steps the validation L1 (on
     `val_split`, when the data has it) is measured and the policy folder is updated.
 
@@ -171,14 +173,14 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     world = world.to(dev).eval()
     for p in world.parameters():
         p.requires_grad_(False)
-    train = latent_action_pairs(world, data_dir, split, window_stride, device=dev, progress=progress,
-                                particles=probe_particles, state=with_state)
+    train = cached_pairs(pairs_cache, world, data_dir, split, window_stride, device=dev, progress=progress,
+                         particles=probe_particles, state=with_state)
     val = None
     if val_split:
         try:
-            val = latent_action_pairs(world, data_dir, val_split, window_stride, device=dev,
-                                      progress=progress, latents="both", particles=probe_particles,
-                                      state=with_state)
+            val = cached_pairs(pairs_cache, world, data_dir, val_split, window_stride, device=dev,
+                               progress=progress, latents="both", particles=probe_particles,
+                               state=with_state)
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
     if probe_particles and val is None:

@@ -1,0 +1,90 @@
+"""A folder cache for the (latent action, action) pairs of `latent_action_pairs`.
+
+Encoding every episode of a split with the frozen LPWM is the slow part of `lpwm policy train`
+and `lpwm policy ground` on a CPU (minutes to tens of minutes); the training after it is quick.
+With a cache folder the pairs are computed once per (world model, data, split, settings) and
+read back by later runs, for example to train a mapping network longer, or to ground the latent
+policy on the same pairs:
+
+    CACHE/pairs-<sha12>.safetensors    the tensors of one call, and its key as metadata
+
+The key holds the SHA-256 of the world model's weights and of its config, the data folder's
+resolved path and the SHA-256 of its `index.json`, the split and the settings that change the
+pairs (window stride, latents, particles, state, prior inputs, device type). A file whose stored
+key differs from the one asked for is never used. Files are written atomically (a temporary
+file, then a rename) and read without executing code (safetensors).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Optional
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from lpwm.policy.pairs import latent_action_pairs
+
+CONTENT_ARGS = ("latents", "particles", "state", "prior_inputs")  # kwargs that change the pairs
+
+
+def world_sha256(model) -> str:
+    """SHA-256 over the world model's weights (names, dtypes, shapes, bytes), in name order."""
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        t = t.detach().to("cpu").contiguous().reshape(-1)
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def pairs_key(model, data_dir, split: str, window_stride: int, device="cpu", **kwargs) -> dict:
+    """The cache key of `latent_action_pairs(model, data_dir, split, window_stride, **kwargs)`."""
+    index = Path(data_dir) / "index.json"
+    if not index.is_file():
+        raise FileNotFoundError(f"{data_dir}: no index.json (not an lpwm dataset folder)")
+    cfg = json.dumps(dataclasses.asdict(model.cfg), sort_keys=True, default=str)
+    return {
+        "world": world_sha256(model),
+        "world_config": hashlib.sha256(cfg.encode()).hexdigest(),
+        "data": str(Path(data_dir).resolve()),
+        "data_index": hashlib.sha256(index.read_bytes()).hexdigest(),
+        "split": split,
+        "window_stride": int(window_stride),
+        "device": torch.device(device).type,
+        **{k: kwargs[k] for k in CONTENT_ARGS if k in kwargs},
+    }
+
+
+def cached_pairs(cache_dir: Optional[str | Path], model, data_dir, split: str = "train",
+                 window_stride: int = 1, log=print, **kwargs) -> dict[str, torch.Tensor]:
+    """`latent_action_pairs(model, data_dir, split, window_stride, **kwargs)`, read from
+    `cache_dir` when an earlier call with the same key wrote it there, else computed and
+    written there; without `cache_dir`, computed. Returns the same dict of CPU tensors."""
+    if cache_dir is None:
+        return latent_action_pairs(model, data_dir, split, window_stride, **kwargs)
+    key = pairs_key(model, data_dir, split, window_stride, **kwargs)
+    text = json.dumps(key, sort_keys=True)
+    folder = Path(cache_dir)
+    if folder.exists() and not folder.is_dir():
+        raise NotADirectoryError(f"pairs cache {folder}: exists and is not a folder")
+    path = folder / f"pairs-{hashlib.sha256(text.encode()).hexdigest()[:12]}.safetensors"
+    if path.is_file():
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            stored = (f.metadata() or {}).get("key")
+        if stored == text:
+            log(f"latent actions ({split}): read from the cache {path}")
+            return load_file(str(path))
+        log(f"pairs cache {path}: made for another key; recomputing and replacing it")
+    out = latent_action_pairs(model, data_dir, split, window_stride, **kwargs)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
+    save_file({k: v.contiguous() for k, v in out.items()}, str(tmp), metadata={"key": text})
+    os.replace(tmp, path)
+    log(f"latent actions ({split}): cached in {path}")
+    return out
