@@ -115,7 +115,7 @@ def active_histogram(x: torch.Tensor, threshold: float = 0.5) -> dict[int, float
 
 
 def cached_transitions(world, policy: str, data: str, stride: int, episodes: Optional[int],
-                       cache: Optional[str]) -> tuple[dict, dict]:
+                       cache: Optional[str], progress: bool = True) -> tuple[dict, dict]:
     """(train, val) transitions; with `cache`, loaded from that file when it was written for the
     same policy, data, stride and episodes (ValueError naming the difference otherwise), else
     collected and saved there (atomically)."""
@@ -128,8 +128,8 @@ def cached_transitions(world, policy: str, data: str, stride: int, episodes: Opt
                 raise ValueError(f"--cache {cache}: made with {k}={blob['key'].get(k)!r}, this run has "
                                  f"{k}={v!r}; use another cache file or delete this one")
         return blob["train"], blob["val"]
-    train = transitions(world, data, "train", stride, episodes)
-    val = transitions(world, data, "val", 1, episodes)
+    train = transitions(world, data, "train", stride, episodes, progress)
+    val = transitions(world, data, "val", 1, episodes, progress)
     if cache is not None:
         tmp = f"{cache}.tmp{os.getpid()}"
         torch.save({"key": key, "train": train, "val": val}, tmp)
@@ -243,11 +243,13 @@ def main(argv=None) -> int:
                          "the actions themselves (behaviour cloning from the particles) or the "
                          "data's ground-truth state at t (how precisely the particles locate the objects)")
     ap.add_argument("--cache", help="transitions file: written on the first run, read on later ones")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     world, mapping, meta = load_lpwm_policy(args.policy)
     t0 = time.time()
-    train, val = cached_transitions(world, args.policy, args.data, args.stride, args.episodes, args.cache)
+    train, val = cached_transitions(world, args.policy, args.data, args.stride, args.episodes, args.cache,
+                                    progress=not args.no_progress)
     print(f"{len(train['z'])} training / {len(val['z'])} validation transitions ({time.time() - t0:.0f} s)")
     print("particles on per frame (val): " + ", ".join(f"{n}: {p:.1%}" for n, p in active_histogram(val["x"]).items()))
     run_probe(mapping, train, val, args.steps, meta["optim"]["loss"], args.seed, target=args.target)
