@@ -24,7 +24,9 @@ reads the same observations and goals as images.
 With `--target state` (data with ground-truth `states`, as `lpwm data make pusher` writes) it
 regresses the simulator state at t instead and prints the mean absolute error of every state
 field next to that field's spread: how precisely the particles locate the objects. Every run
-first prints how many particles are on (transparency > 0.5) per frame.
+first prints how many particles are on (transparency > 0.5) per frame, and how much the latent
+policy uses the goal: its means decoded with each validation episode's own goal image and with
+the next episode's.
 
 Collecting the transitions is the slow part (minutes per thousand episodes on a CPU);
 `--cache FILE` saves them on the first run and reloads them on later ones (checked against the
@@ -73,12 +75,16 @@ def transitions(model, data_dir, split: str, stride: int = 1, max_episodes: Opti
     """Per transition t -> t+1 into a real frame (every `stride`-th t of each episode), one view:
     "x" [S, M, 9 + 2 d_feat] probe input, "z" / "z_policy" [S, M+1, d_c] inverse latents and latent policy
     means, "state" [S, M+1, 3] (`particle_state` at t), "actions" [S, A]; where the data has
-    ground-truth object states, "sim_state" [S, N*F] (the data's `states` at t, flattened)."""
+    ground-truth object states, "sim_state" [S, N*F] (the data's `states` at t, flattened); for
+    a goal-conditioned model and more than one episode, "z_policy_swapped" [S, M+1, d_c]: the
+    latent policy's means with the next episode's goal image instead of the episode's own."""
     if model.cfg.particles.n_views != 1:
         raise ValueError("latent_policy_probe handles single-view models only")
     eps, _ = policy_episodes(model, data_dir, split, "the probe compares decoded actions with them")
     n_ep = len(eps) if max_episodes is None else min(len(eps), int(max_episodes))
-    out: dict[str, list] = {k: [] for k in ("x", "z", "z_policy", "state", "actions", "sim_state")}
+    keys = ("x", "z", "z_policy", "z_policy_swapped", "state", "actions", "sim_state")
+    out: dict[str, list] = {k: [] for k in keys}
+    swap = model.cfg.world.goal_condition and n_ep > 1
     for e in tqdm(range(n_ep), desc=f"transitions ({split})", disable=not progress, dynamic_ncols=True):
         item = eps[e]
         real = int(item["valid"].sum())
@@ -98,6 +104,9 @@ def transitions(model, data_dir, split: str, stride: int = 1, max_episodes: Opti
                                    goal_x.expand(len(t), -1, -1)], -1))
         out["z"].append(z[t])
         out["z_policy"].append(zp[t])
+        if swap:
+            other = goal_images_of(eps[(e + 1) % n_ep]["goal"][None], "cpu")
+            out["z_policy_swapped"].append(policy_means(model, st, model.goal_projection(other), real - 1)[t])
         out["state"].append(particle_state(pos[None], tr[None])[0, t])
         out["actions"].append(torch.from_numpy(item["actions"][:real - 1]).float()[t])
         if "states" in item:
@@ -135,6 +144,23 @@ def cached_transitions(world, policy: str, data: str, stride: int, episodes: Opt
         torch.save({"key": key, "train": train, "val": val}, tmp)
         os.replace(tmp, cache)
     return train, val
+
+
+def goal_swap_report(mapping, pairs: dict, loss: str) -> Optional[dict[str, float]]:
+    """How much the latent policy uses the goal: the decoded action error of its means with the
+    episode's own goal ("true") and with another episode's ("swapped"), and the mean L1 distance
+    between the two decoded actions ("moved") next to the data's mean |a| ("data"); None without
+    "z_policy_swapped"."""
+    if "z_policy_swapped" not in pairs:
+        return None
+    with torch.no_grad():
+        state = pairs["state"][:, None] if mapping.cfg.state_dim else None
+        a_true = mapping(pairs["z_policy"][:, None], state)[:, 0]
+        a_swap = mapping(pairs["z_policy_swapped"][:, None], state)[:, 0]
+    return {"true": float(action_loss(a_true, pairs["actions"], kind=loss)),
+            "swapped": float(action_loss(a_swap, pairs["actions"], kind=loss)),
+            "moved": float((a_true - a_swap).abs().sum(-1).mean()),
+            "data": float(pairs["actions"].abs().sum(-1).mean())}
 
 
 def decoded_error(mapping, z: torch.Tensor, pairs: dict, loss: str) -> float:
@@ -252,6 +278,11 @@ def main(argv=None) -> int:
                                     progress=not args.no_progress)
     print(f"{len(train['z'])} training / {len(val['z'])} validation transitions ({time.time() - t0:.0f} s)")
     print("particles on per frame (val): " + ", ".join(f"{n}: {p:.1%}" for n, p in active_histogram(val["x"]).items()))
+    swap = goal_swap_report(mapping, val, meta["optim"]["loss"])
+    if swap is not None:
+        print(f"latent policy means with another episode's goal (val): decoded {meta['optim']['loss']} "
+              f"{swap['swapped']:.4f} against {swap['true']:.4f} with the own goal; the decoded actions "
+              f"move by {swap['moved']:.4f} on average (the data's |a|: {swap['data']:.4f})")
     run_probe(mapping, train, val, args.steps, meta["optim"]["loss"], args.seed, target=args.target)
     return 0
 

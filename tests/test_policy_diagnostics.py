@@ -192,3 +192,31 @@ def test_latent_policy_probe_state_target_histogram_and_cache(dataset, tmp_path,
         torch.testing.assert_close(val[k], got[k])
     with pytest.raises(ValueError, match="stride=2"):
         mod.cached_transitions(world, policy, dataset, 1, None, str(cache))
+
+
+def test_latent_policy_probe_goal_swap(dataset):
+    """The probe's goal-swap check: the latent policy's means with the next episode's goal, and
+    the report decoding both through the mapping."""
+    mod = load_script("latent_policy_probe")
+    world, _ = micro_world()
+    torch.manual_seed(4)
+    with torch.no_grad():  # make the goal matter
+        for p in world.context.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    got = mod.transitions(world, dataset, "train", progress=False)
+    eps = EpisodeDataset(dataset, "train")
+    st = encode_states(world, images_of(eps[0]["frames"][None], "cpu"))
+    goal1 = torch.from_numpy(eps[1]["goal"]).permute(0, 3, 1, 2).float() / 255.0
+    want = mod.policy_means(world, st, world.goal_projection(goal1), 9)
+    torch.testing.assert_close(got["z_policy_swapped"][:9], want)
+    assert not torch.allclose(got["z_policy_swapped"], got["z_policy"])
+    net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2, state_dim=3)).eval()
+    rep = mod.goal_swap_report(net, got, "l1")
+    with torch.no_grad():
+        a = net(got["z_policy"][:, None], got["state"][:, None])[:, 0]
+        b = net(got["z_policy_swapped"][:, None], got["state"][:, None])[:, 0]
+    assert rep["true"] == pytest.approx(float((a - got["actions"]).abs().sum(-1).mean()), rel=1e-5)
+    assert rep["swapped"] == pytest.approx(float((b - got["actions"]).abs().sum(-1).mean()), rel=1e-5)
+    assert rep["moved"] == pytest.approx(float((a - b).abs().sum(-1).mean()), rel=1e-5)
+    one = mod.transitions(world, dataset, "val", progress=False)  # a single episode: nothing to swap
+    assert "z_policy_swapped" not in one and mod.goal_swap_report(net, one, "l1") is None
