@@ -173,6 +173,36 @@ def decoded_error(mapping, z: torch.Tensor, pairs: dict, loss: str) -> float:
 TARGETS = ("latents", "actions", "state")
 
 
+def probe_mlp(train: dict, val: dict, d_out: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, nn.Module]:
+    """The probe's inputs, normalised by the training split's statistics and flattened
+    (x, xv [S, M * (9 + 2 d_feat)]), and its three-layer MLP with d_out outputs (seeded)."""
+    torch.manual_seed(seed)
+    mu, sd = train["x"].mean(0), train["x"].std(0).clamp_min(0.05)
+    x, xv = ((train["x"] - mu) / sd).flatten(1), ((val["x"] - mu) / sd).flatten(1)
+    net = nn.Sequential(nn.Linear(x.shape[1], 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
+                        nn.Linear(512, d_out))
+    return x, xv, net
+
+
+def fit_probe(net: nn.Module, x: torch.Tensor, y: torch.Tensor, xv: torch.Tensor, criterion,
+              evaluate, steps: int, seed: int, every: int) -> list[dict]:
+    """AdamW (lr 1e-3) on batches of 256 of (x, y) with `criterion(pred, target)`; every `every`
+    steps and at the end, `evaluate(step, net(xv))` gives one record. Returns the records."""
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    records = []
+    for step in range(1, steps + 1):
+        idx = torch.randint(0, len(x), (256,), generator=gen)
+        err = criterion(net(x[idx]), y[idx])
+        opt.zero_grad()
+        err.backward()
+        opt.step()
+        if step % every == 0 or step == steps:
+            with torch.no_grad():
+                records.append(evaluate(step, net(xv)))
+    return records
+
+
 def state_probe(train: dict, val: dict, steps: int, seed: int = 0, every: int = 500,
                 log=print) -> list[dict]:
     """The probe's MLP regressing the data's ground-truth state at t ("sim_state") with an L1 loss;
@@ -181,32 +211,19 @@ def state_probe(train: dict, val: dict, steps: int, seed: int = 0, every: int = 
     if "sim_state" not in train or "sim_state" not in val:
         raise ValueError("--target state needs ground-truth states in the data (the `states` of its "
                          "episodes, as `lpwm data make pusher` writes them)")
-    torch.manual_seed(seed)
-    mu, sd = train["x"].mean(0), train["x"].std(0).clamp_min(0.05)
-    x, xv = ((train["x"] - mu) / sd).flatten(1), ((val["x"] - mu) / sd).flatten(1)
     cols = torch.nonzero(train["sim_state"].std(0) > 1e-6).flatten()
     y, yv = train["sim_state"][:, cols], val["sim_state"][:, cols]
     spread = (yv - yv.median(0).values).abs().mean(0)
-    net = nn.Sequential(nn.Linear(x.shape[1], 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
-                        nn.Linear(512, len(cols)))
-    opt = torch.optim.AdamW(net.parameters(), 1e-3)
-    gen = torch.Generator().manual_seed(seed)
+    x, xv, net = probe_mlp(train, val, len(cols), seed)
     log(f"state columns {cols.tolist()}: mean absolute deviation from the median (val) "
         + " ".join(f"{float(v):.4f}" for v in spread))
-    records = []
-    for step in range(1, steps + 1):
-        idx = torch.randint(0, len(x), (256,), generator=gen)
-        err = (net(x[idx]) - y[idx]).abs().mean()
-        opt.zero_grad()
-        err.backward()
-        opt.step()
-        if step % every == 0 or step == steps:
-            with torch.no_grad():
-                e = (net(xv) - yv).abs().mean(0)
-            rec = {"step": step, "state_error": e.tolist(), "columns": cols.tolist(), "spread": spread.tolist()}
-            log(f"step {step}: MLP mean absolute state error " + " ".join(f"{float(v):.4f}" for v in e))
-            records.append(rec)
-    return records
+
+    def evaluate(step, pred):
+        e = (pred - yv).abs().mean(0)
+        log(f"step {step}: MLP mean absolute state error " + " ".join(f"{float(v):.4f}" for v in e))
+        return {"step": step, "state_error": e.tolist(), "columns": cols.tolist(), "spread": spread.tolist()}
+
+    return fit_probe(net, x, y, xv, lambda p, t: (p - t).abs().mean(), evaluate, steps, seed, every)
 
 
 def run_probe(mapping, train: dict, val: dict, steps: int, loss: str = "l1", seed: int = 0,
@@ -218,42 +235,29 @@ def run_probe(mapping, train: dict, val: dict, steps: int, loss: str = "l1", see
         raise ValueError(f"target={target!r}: expected one of {', '.join(TARGETS)}")
     if target == "state":
         return state_probe(train, val, steps, seed, every, log)
-    torch.manual_seed(seed)
-    mu, sd = train["x"].mean(0), train["x"].std(0).clamp_min(0.05)
-    x, xv = ((train["x"] - mu) / sd).flatten(1), ((val["x"] - mu) / sd).flatten(1)
     to_actions = target == "actions"
     goal = (train["actions"] if to_actions else train["z"]).flatten(1)
-    net = nn.Sequential(nn.Linear(x.shape[1], 512), nn.GELU(), nn.Linear(512, 512), nn.GELU(),
-                        nn.Linear(512, goal.shape[1]))
-    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    x, xv, net = probe_mlp(train, val, goal.shape[1], seed)
     const = train["actions"].median(0).values if loss == "l1" else train["actions"].mean(0)
     log(f"val {loss}: inverse latents {decoded_error(mapping, val['z'], val, loss):.4f}; latent policy "
         f"means {decoded_error(mapping, val['z_policy'], val, loss):.4f} (latent MSE "
         f"{(val['z_policy'] - val['z']).pow(2).mean():.4f}); constant "
         f"{float(action_loss(const.expand_as(val['actions']), val['actions'], kind=loss)):.4f}")
-    gen = torch.Generator().manual_seed(seed)
-    records = []
-    for step in range(1, steps + 1):
-        idx = torch.randint(0, len(x), (256,), generator=gen)
-        pred = net(x[idx])
-        err = (action_loss(pred, goal[idx], kind=loss) if to_actions
-               else (pred - goal[idx]).pow(2).mean())
-        opt.zero_grad()
-        err.backward()
-        opt.step()
-        if step % every == 0 or step == steps:
-            with torch.no_grad():
-                pred = net(xv)
-            if to_actions:
-                rec = {"step": step, "action_error": float(action_loss(pred, val["actions"], kind=loss))}
-                log(f"step {step}: MLP {loss} to the actions {rec['action_error']:.4f}")
-            else:
-                pred = pred.view_as(val["z"])
-                rec = {"step": step, "latent_mse": float((pred - val["z"]).pow(2).mean()),
-                       "action_error": decoded_error(mapping, pred, val, loss)}
-                log(f"step {step}: MLP latent MSE {rec['latent_mse']:.4f}, mapped {loss} {rec['action_error']:.4f}")
-            records.append(rec)
-    return records
+
+    def evaluate(step, pred):
+        if to_actions:
+            rec = {"step": step, "action_error": float(action_loss(pred, val["actions"], kind=loss))}
+            log(f"step {step}: MLP {loss} to the actions {rec['action_error']:.4f}")
+            return rec
+        pred = pred.view_as(val["z"])
+        rec = {"step": step, "latent_mse": float((pred - val["z"]).pow(2).mean()),
+               "action_error": decoded_error(mapping, pred, val, loss)}
+        log(f"step {step}: MLP latent MSE {rec['latent_mse']:.4f}, mapped {loss} {rec['action_error']:.4f}")
+        return rec
+
+    criterion = ((lambda p, t: action_loss(p, t, kind=loss)) if to_actions
+                 else (lambda p, t: (p - t).pow(2).mean()))
+    return fit_probe(net, x, goal, xv, criterion, evaluate, steps, seed, every)
 
 
 def main(argv=None) -> int:

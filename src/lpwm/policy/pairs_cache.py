@@ -24,21 +24,18 @@ from pathlib import Path
 from typing import Optional
 
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from lpwm.policy.pairs import latent_action_pairs
+from lpwm.policy.store import state_bytes
 
 CONTENT_ARGS = ("latents", "particles", "state", "prior_inputs")  # kwargs that change the pairs
 
 
 def world_sha256(model) -> str:
-    """SHA-256 over the world model's weights (names, dtypes, shapes, bytes), in name order."""
-    h = hashlib.sha256()
-    for name, t in sorted(model.state_dict().items()):
-        t = t.detach().to("cpu").contiguous().reshape(-1)
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()
+    """SHA-256 of the world model's weights as a policy folder stores them (`state_bytes`)."""
+    return hashlib.sha256(state_bytes(model.state_dict())).hexdigest()
 
 
 def pairs_key(model, data_dir, split: str, window_stride: int, device="cpu", **kwargs) -> dict:
@@ -73,8 +70,6 @@ def cached_pairs(cache_dir: Optional[str | Path], model, data_dir, split: str = 
         raise NotADirectoryError(f"pairs cache {folder}: exists and is not a folder")
     path = folder / f"pairs-{hashlib.sha256(text.encode()).hexdigest()[:12]}.safetensors"
     if path.is_file():
-        from safetensors import safe_open
-
         with safe_open(str(path), framework="pt") as f:
             stored = (f.metadata() or {}).get("key")
         if stored == text:

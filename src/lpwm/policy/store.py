@@ -35,7 +35,9 @@ class PolicyError(ValueError):
     """A policy folder is missing, incomplete, corrupt, or of another kind than expected."""
 
 
-def _state_bytes(state: dict[str, torch.Tensor]) -> bytes:
+def state_bytes(state: dict[str, torch.Tensor]) -> bytes:
+    """A state dict as safetensors bytes: what a policy folder stores, and what its SHA-256 is
+    taken of (also the world-model key of `lpwm.policy.pairs_cache`)."""
     # Copies: safetensors refuses tensors that share memory, and needs contiguous CPU tensors.
     return save_safetensors({k: v.detach().to("cpu", copy=True).contiguous() for k, v in state.items()},
                             metadata={"format": "pt"})
@@ -69,7 +71,7 @@ def save_policy(folder: str | Path, kind: str, weights: dict[str, dict[str, torc
     folder.mkdir(parents=True, exist_ok=True)
     files = {}
     for name, state in weights.items():
-        data = _state_bytes(state)
+        data = state_bytes(state)
         sha = hashlib.sha256(data).hexdigest()
         fname = f"{name}-{sha[:12]}.safetensors"
         if not (folder / fname).is_file():
