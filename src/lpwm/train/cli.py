@@ -148,6 +148,7 @@ def run_train(args: argparse.Namespace) -> int:
                   "to train further")
             return 0
     main = dist_info_from_env().is_main
+    together = False  # True when every process ends here alike (then they meet at a barrier)
     try:
         if args.resume is None:
             trainer = Trainer(cfg, args.out, overwrite=args.overwrite, **options)
@@ -155,14 +156,16 @@ def run_train(args: argparse.Namespace) -> int:
             data = str(args.data) if args.data is not None else None
             trainer = Trainer.resume(args.resume, steps=args.steps, data=data, **options)
         result = trainer.fit()
-    except NonFiniteLossError as e:
+        together = True
+    except NonFiniteLossError as e:  # decided on all-reduced flags, so raised by every process
+        together = True
         print(f"lpwm train: {e}", file=sys.stderr)
         return 3
     except ModelUnavailableError as e:
         print(f"lpwm train: error: {e}", file=sys.stderr)
         return 2
     finally:
-        shutdown_distributed()
+        shutdown_distributed(wait=together)
     if main:
         print(f"{result.reason}: step {result.step}, run folder {result.run_dir}, "
               f"last checkpoint {result.checkpoint}")

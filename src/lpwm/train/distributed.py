@@ -103,9 +103,15 @@ def setup_distributed(device_spec: str) -> tuple[DistInfo, torch.device]:
     return info, device
 
 
-def shutdown_distributed() -> None:
-    """Leave the process group if this process joined one."""
+def shutdown_distributed(wait: bool = True) -> None:
+    """Leave the process group if this process joined one.
+
+    With wait (a normal end, reached by every process), each first waits at a barrier: a gloo process that tears its group down while a
+    peer is still finishing (rank 0 writing the last checkpoint, say) can make that peer abort
+    at exit ("terminate called without an active exception")."""
     if dist.is_available() and dist.is_initialized():
+        if wait and dist.get_world_size() > 1:
+            dist.barrier()
         dist.destroy_process_group()
 
 
