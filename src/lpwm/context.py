@@ -26,7 +26,8 @@ Conditioning (paper Appendix "Action/Language/Goal image conditioning"):
   attention's keys, so they cannot change any other token (the temporal attention runs per
   token); False reproduces the reference, which has no mask (reference-spec 6.16);
 - goal image: the goal frame's tokens -> Linear -> RMSNorm -> GELU, added per particle to the
-  condition at every frame.
+  condition at every frame. With ``WorldConfig.policy_goal_attention`` (not in the reference)
+  the prior head also reads the goal tokens through `lpwm.nn.goal_attention.GoalAttention`.
 
 Multi-view (V views, model batch folded as b*V + v): the V token sets of a frame are
 concatenated on the token axis, each with its view embedding, so attention spans all views.
@@ -48,6 +49,7 @@ import torch
 from torch import nn
 
 from lpwm.config import ParticleConfig, WorldConfig
+from lpwm.nn.goal_attention import GoalAttention
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.tokens import ParticleTokenProjection, TokenPool, patch_origins, split_text
 from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
@@ -140,6 +142,16 @@ class LatentActionModule(nn.Module):
             self.posterior_pool = self.prior_pool = None
         self.posterior_head = nn.Linear(d, 2 * world.context_dim)
         self.prior_head = nn.Linear(d, 2 * world.context_dim)
+        self.prior_goal_attn = (GoalAttention(d, world.ctx_heads)
+                                if world.policy_goal_attention else None)
+
+    def prior(self, h: torch.Tensor, goal_proj: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The latent policy's head on per-view tokens h [B*V, F, n, D]: [B*V, F, n, 2 d_c]
+        (mean and log-variance), through `GoalAttention` with the goal tokens when built
+        with ``policy_goal_attention``."""
+        if self.prior_goal_attn is not None:
+            h = self.prior_goal_attn(h, goal_proj)
+        return self.prior_head(h)
 
     def tokens(self, *latents: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -199,7 +211,7 @@ class LatentActionModule(nn.Module):
         else:
             if self.n_views > 1:
                 h = split_views(h, self.n_views)
-            post, prior = self.posterior_head(h), self.prior_head(h)
+            post, prior = self.posterior_head(h), self.prior(h, goal_proj)
         post_mu, post_logvar = post.chunk(2, dim=-1)
         prior_mu, prior_logvar = prior.chunk(2, dim=-1)
         return ContextOut(post_mu, post_logvar, prior_mu, prior_logvar, goal_proj)

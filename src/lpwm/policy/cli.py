@@ -163,6 +163,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="use every S-th window offset when computing the training pairs")
     r.add_argument("--pairs-cache", metavar="DIR",
                    help="folder caching the pairs (as in `policy train --pairs-cache`)")
+    r.add_argument("--goal-attention", action="store_true",
+                   help="not in the reference: put a GoalAttention block (the goal's particle "
+                        "tokens as attention keys) in front of the head and train it too "
+                        "(lpwm.nn.goal_attention)")
     r.set_defaults(func=run_ground)
 
 
@@ -228,7 +232,7 @@ def run_ground(args) -> int:
                              val_split=args.val_split or None, window_stride=args.window_stride,
                              seed=args.seed, device=args.device, ckpt_every=args.ckpt_every,
                              progress=not args.no_progress, overwrite=args.overwrite,
-                             pairs_cache=args.pairs_cache)
+                             pairs_cache=args.pairs_cache, goal_attention=args.goal_attention)
     x = r.extra
     if "val_means" in x:
         print(f"latent policy, val action error through the mapping: means {x['before_means']:.4f} -> "

@@ -9,7 +9,8 @@ inverse head's posterior. On the pusher this prior keeps what is common to all m
 which way the stick goes: its means decode no better than a constant action (`lpwm policy
 diagnose`, rows "latent policy means/samples"; docs/policy.md).
 
-What. Everything but the prior head stays frozen: encoder, dynamics, the context backbone and the
+What. Everything but the prior head (and, with `goal_attention`, the `GoalAttention` module
+in front of it) stays frozen: encoder, dynamics, the context backbone and the
 inverse head (so the mapping network's inputs do not change) and the mapping network. The
 prior head (the Linear that reads the backbone's token h_t and gives the mean and log-variance
 of z_c^t per particle) is trained on the (video, action) pairs of the mapping network with
@@ -22,6 +23,13 @@ state-aware mapping, and KL the world model's own context KL (summed over d_c, a
 tokens), which keeps the proposals where the dynamics and the inverse head were trained. The
 result is a policy folder like the input one whose world weights carry the new prior head; the
 controller, `policy eval` and `diagnose` use it unchanged.
+
+goal_attention (not in the reference; `lpwm policy ground --goal-attention`): the head first
+refines h_t with `lpwm.nn.goal_attention.GoalAttention`, which attends to the goal image's
+projected particle tokens and to the other tokens of the frame. Its residual branches start at
+zero, so training starts from the input policy exactly; the folder written records
+`model.world.policy_goal_attention=true` in its world config, and the controller builds the
+world model with the module.
 """
 from __future__ import annotations
 
@@ -31,6 +39,7 @@ from typing import Optional
 
 import torch
 
+from lpwm.nn.goal_attention import GoalAttention
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
 from lpwm.policy.mapping import lpwm_policy_from
 from lpwm.policy.pairs_cache import cached_pairs
@@ -45,18 +54,51 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor,
                   - 1.0).sum(-1)
 
 
+class PriorHead(torch.nn.Module):
+    """The latent policy's head as grounding trains it, on pairs' view-major tokens.
+
+    linear: the world's `prior_head`; goal_attn: its `prior_goal_attn` (a `GoalAttention`) or
+    None. h [S, V*n, D] and goal tokens [S, V*n, D] (or None) -> [S, V*n, 2 d_c], as
+    `LatentActionModule.prior` gives per view."""
+
+    def __init__(self, linear: torch.nn.Module, goal_attn: Optional[torch.nn.Module] = None,
+                 n_views: int = 1):
+        super().__init__()
+        self.linear, self.goal_attn, self.n_views = linear, goal_attn, n_views
+
+    def forward(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None) -> torch.Tensor:
+        if self.goal_attn is not None:
+            s, n, d = h.shape
+            per_view = (s * self.n_views, 1, n // self.n_views, d)  # views major -> batch
+            g = None if goal is None else goal.reshape(per_view)
+            h = self.goal_attn(h.reshape(per_view), g).reshape(s, n, d)
+        return self.linear(h)
+
+    def world_state(self) -> dict[str, torch.Tensor]:
+        """The head's weights under the world model's parameter names."""
+        sd = {f"context.prior_head.{k}": v for k, v in self.linear.state_dict().items()}
+        if self.goal_attn is not None:
+            sd.update({f"context.prior_goal_attn.{k}": v
+                       for k, v in self.goal_attn.state_dict().items()})
+        return sd
+
+
 class PriorObjective:
     """The grounding loss of a prior head on cached pairs (module docstring).
 
-    pairs: `latent_action_pairs(..., prior_inputs=True)` ("h" [S, N, D], "z"/"z_logvar"
-    [S, N, d_c], "actions" [S, A], "state" [S, N, 3] for a state-aware mapping)."""
+    head: a `PriorHead` (or a module h -> [S, N, 2 d_c], such as the world's `prior_head`).
+    Batches as `batch_of` makes them from `latent_action_pairs(..., prior_inputs=True)`: "h"
+    [S, N, D], "z"/"z_logvar" [S, N, d_c], "actions" [S, A], "state" [S, N, 3] for a
+    state-aware mapping, "goal" [S, N, D] for a goal-conditioned world model."""
 
     def __init__(self, head: torch.nn.Module, mapping, kl_weight: float, loss: str = "l1"):
         self.head, self.mapping, self.kl_weight, self.loss = head, mapping, kl_weight, loss
 
-    def proposals(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def proposals(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
         """Prior mean and log-variance [S, N, d_c] of backbone tokens h [S, N, D]."""
-        mu, logvar = self.head(h).chunk(2, dim=-1)
+        out = self.head(h, goal) if isinstance(self.head, PriorHead) else self.head(h)
+        mu, logvar = out.chunk(2, dim=-1)
         return mu, logvar
 
     def decode(self, z: torch.Tensor, state: Optional[torch.Tensor]) -> torch.Tensor:
@@ -67,7 +109,7 @@ class PriorObjective:
                  gen: Optional[torch.Generator] = None) -> tuple[torch.Tensor, dict[str, float]]:
         """(loss, {"action": its action error, "kl": its mean context KL}) on a batch of pairs;
         sample: decode one reparameterised sample per pair (drawn with `gen`), else the means."""
-        mu, logvar = self.proposals(batch["h"])
+        mu, logvar = self.proposals(batch["h"], batch.get("goal"))
         z = mu
         if sample:
             eps = torch.randn(mu.shape, generator=gen, device="cpu").to(mu.device)
@@ -78,8 +120,13 @@ class PriorObjective:
         return act + self.kl_weight * kl, {"action": act.item(), "kl": kl.item()}
 
 
-def _subset(pairs: dict, idx: torch.Tensor, dev) -> dict:
-    return {k: v[idx].to(dev) for k, v in pairs.items() if k in ("h", "z", "z_logvar", "actions", "state")}
+def batch_of(pairs: dict, idx: torch.Tensor, dev) -> dict:
+    """The pairs idx [S] of `latent_action_pairs(..., prior_inputs=True)` on `dev`, with each
+    pair's goal tokens as "goal" [S, N, D] when the pairs carry them."""
+    out = {k: v[idx].to(dev) for k, v in pairs.items() if k in ("h", "z", "z_logvar", "actions", "state")}
+    if "goal_proj" in pairs:
+        out["goal"] = pairs["goal_proj"][pairs["episode"][idx]].to(dev)
+    return out
 
 
 @torch.no_grad()
@@ -91,7 +138,7 @@ def evaluate_prior(objective: PriorObjective, pairs: dict, dev, seed: int = 0,
     gen = torch.Generator().manual_seed(seed)
     tot = {"means": 0.0, "samples": 0.0, "kl": 0.0}
     for s in range(0, len(pairs["h"]), chunk):
-        b = _subset(pairs, torch.arange(s, min(s + chunk, len(pairs["h"]))), dev)
+        b = batch_of(pairs, torch.arange(s, min(s + chunk, len(pairs["h"]))), dev)
         n = len(b["h"])
         _, m = objective(b, sample=False)
         _, r = objective(b, sample=True, gen=gen)
@@ -107,11 +154,13 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
                          split: str = "train", val_split: Optional[str] = "val",
                          window_stride: int = 4, seed: int = 0, device="auto",
                          ckpt_every: int = 500, progress: bool = True,
-                         overwrite: bool = False, pairs_cache: Optional[str] = None) -> FitResult:
+                         overwrite: bool = False, pairs_cache: Optional[str] = None,
+                         goal_attention: bool = False) -> FitResult:
     """Fine-tune the prior head of the LPWM policy folder `policy` on `data_dir` and write the
     grounded policy to `out` (module docstring). Returns the `FitResult`, whose `extra` holds
     the validation errors before ("before_*") and after grounding. pairs_cache: a folder where
-    the pairs are read from or written to (`lpwm.policy.pairs_cache`)."""
+    the pairs are read from or written to (`lpwm.policy.pairs_cache`). goal_attention: add a
+    `GoalAttention` in front of the head (module docstring); a policy that has one keeps it."""
     if Path(out).resolve() == Path(policy).resolve():
         raise ValueError(f"--out {out} is the input policy; write the grounded policy elsewhere")
     out = check_new_folder(out, overwrite)
@@ -125,6 +174,10 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
         raise ValueError(f"{policy}: the world model has one global latent action per frame "
                          f"(model.world.ctx_pool={world.cfg.world.ctx_pool}); grounding fine-tunes "
                          "the per-particle latent policy head (ctx_pool=none)")
+    w = world.cfg.world
+    if goal_attention and not w.goal_condition:
+        raise ValueError(f"{policy}: --goal-attention needs a goal-conditioned world model "
+                         "(model.world.goal_condition=true)")
     for p in list(world.parameters()) + list(mapping.parameters()):
         p.requires_grad_(False)
     state = bool(mapping.cfg.state_dim)
@@ -137,14 +190,19 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
     loss_kind = meta["optim"]["loss"]
-    head = copy.deepcopy(world.context.prior_head).to(dev)
+    ctx = world.context
+    goal_attn = copy.deepcopy(ctx.prior_goal_attn)
+    if goal_attn is None and goal_attention:
+        goal_attn = GoalAttention(w.dim, w.ctx_heads)
+    head = PriorHead(copy.deepcopy(ctx.prior_head), goal_attn, world.cfg.particles.n_views).to(dev)
     for p in head.parameters():
         p.requires_grad_(True)
     objective = PriorObjective(head, mapping, kl_weight, loss_kind)
     extra: dict = {}
     if val is not None:
-        before = evaluate_prior(PriorObjective(world.context.prior_head, mapping, kl_weight, loss_kind),
-                                val, dev, seed)
+        before = evaluate_prior(PriorObjective(PriorHead(ctx.prior_head, ctx.prior_goal_attn,
+                                                         world.cfg.particles.n_views),
+                                               mapping, kl_weight, loss_kind), val, dev, seed)
         extra.update({f"before_{k}": v for k, v in before.items()})
         print(f"latent policy before grounding: val {loss_kind} means {before['means']:.4f}, samples "
               f"{before['samples']:.4f}, context KL {before['kl']:.4f}", flush=True)
@@ -154,7 +212,7 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
     def step_fn(step: int) -> float:
         head.train()
         idx = torch.randint(0, len(train["h"]), (batch_size,), generator=gen)
-        loss, _ = objective(_subset(train, idx, dev), sample=sample, gen=gen)
+        loss, _ = objective(batch_of(train, idx, dev), sample=sample, gen=gen)
         return optimizer_step(opt, loss)
 
     def val_fn() -> Optional[float]:
@@ -164,17 +222,19 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
         extra.update(val_means=r["means"], val_samples=r["samples"], val_kl=r["kl"])
         return r["samples" if sample else "means"] + kl_weight * r["kl"]
 
-    prefix = "context.prior_head."
+    if goal_attn is not None:  # the folder's world model is built with the module
+        world_meta = copy.deepcopy(meta["world"])
+        world_meta["config"]["model"]["world"]["policy_goal_attention"] = True
+        meta = {**meta, "world": world_meta}
     grounded = {**meta, "grounding": {
         "from": str(Path(policy).resolve()), "data": str(Path(data_dir).resolve()),
         "split": split, "val_split": val_split, "pairs": len(train["h"]),
         "window_stride": window_stride, "steps": steps, "batch_size": batch_size, "lr": lr,
-        "kl_weight": kl_weight, "sample": sample, "weight_decay": weight_decay, "seed": seed}}
+        "kl_weight": kl_weight, "sample": sample, "weight_decay": weight_decay, "seed": seed,
+        "goal_attention": goal_attn is not None}}
 
     def save_fn(step: int, record: dict) -> None:
-        world_sd = dict(weights["world"])
-        for k, v in head.state_dict().items():
-            world_sd[prefix + k] = v
+        world_sd = {**weights["world"], **{k: v.detach().cpu() for k, v in head.world_state().items()}}
         new = {**weights, "world": world_sd}
         save_policy(out, "lpwm", new, dict(grounded, grounding_train={**record, **extra}))
 

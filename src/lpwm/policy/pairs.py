@@ -133,7 +133,9 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     prior_inputs: also return "h" float [S, V*(M+1), D], the context backbone's output at t
     (what the latent policy's head reads, `LatentActionModule.features`), and "z_logvar", the
     inverse head's log-variances beside "z" (`lpwm.policy.grounding`); needs latents "inverse"
-    or "both" and a model without `ctx_pool`.
+    or "both" and a model without `ctx_pool`. For a goal-conditioned model it adds the goal
+    tokens once per episode, "goal_proj" float [E, V*(M+1), D] (`project_goal`, view-major),
+    and each pair's episode, "episode" long [S] (what `GoalAttention` reads).
     Returns {"z": float [S, V*(M+1), d_c], "actions": float [S, A]} on the CPU.
     """
     if latents not in ("inverse", "policy", "both"):
@@ -159,7 +161,7 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     if est_gb > max_gb:
         raise ValueError(f"about {est_gb:.1f} GB of latent actions for split {split!r} (more than "
                          f"{max_gb} GB); raise --window-stride")
-    zs, zps, parts, sts, acts, hs, lvs = [], [], [], [], [], [], []
+    zs, zps, parts, sts, acts, hs, lvs, gps, eps = [], [], [], [], [], [], [], [], []
     for e in tqdm(range(len(episodes)), desc=f"latent actions ({split})", disable=not progress,
                   dynamic_ncols=True):
         item = episodes[e]
@@ -168,6 +170,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
         states = encode_states(model, images_of(item["frames"][None], device))  # [V, L, ...]
         gp = (model.goal_projection(goal_images_of(item["goal"][None], device))
               if model.cfg.world.goal_condition else None)
+        if prior_inputs and gp is not None:
+            gps.append(gp.reshape(n_tok, -1).cpu())  # [V, 1, M+1, D] -> [V*(M+1), D]
         W = min(T + 1, L)
         offsets = [o for o in range(0, L - W + 1, window_stride) if o < real - 1]
         actions = torch.from_numpy(item["actions"]).float()
@@ -190,6 +194,7 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
                 parts.append(view_major(particle_changes(win["z_pos"], win["z_transp"]), V).cpu()[m])
             if prior_inputs:  # h is already view-major ([n, W, V*(M+1), D])
                 hs.append(h[:, :-1, :n_tok].cpu()[m])
+                eps.append(torch.full((int(m.sum()),), len(gps) - 1, dtype=torch.long))
                 lvs.append(view_major(c.post_logvar[:, 1:], V).cpu()[m])
             if state:
                 sts.append(view_major(particle_state(win["z_pos"][:, :-1], win["z_transp"][:, :-1]), V).cpu()[m])
@@ -208,6 +213,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
         out["state"] = torch.cat(sts)
     if prior_inputs:
         out["h"], out["z_logvar"] = torch.cat(hs), torch.cat(lvs)
+        if gps:
+            out["goal_proj"], out["episode"] = torch.stack(gps), torch.cat(eps)
     return out
 
 

@@ -10,7 +10,8 @@ policy on the same pairs:
 
 The key holds the SHA-256 of the world model's weights and of its config, the data folder's
 resolved path and the SHA-256 of its `index.json`, the split and the settings that change the
-pairs (window stride, latents, particles, state, prior inputs, device type). A file whose stored
+pairs (window stride, latents, particles, state, prior inputs, device type), and the version of
+the pairs' contents (`PAIRS_FORMAT`). A file whose stored
 key differs from the one asked for is never used. Files are written atomically (a temporary
 file, then a rename) and read without executing code (safetensors).
 """
@@ -31,6 +32,8 @@ from lpwm.policy.pairs import latent_action_pairs
 from lpwm.policy.store import state_bytes
 
 CONTENT_ARGS = ("latents", "particles", "state", "prior_inputs")  # kwargs that change the pairs
+# what `latent_action_pairs` returns for those kwargs; 2: prior inputs carry the goal tokens
+PAIRS_FORMAT = 2
 
 
 def world_sha256(model) -> str:
@@ -53,6 +56,7 @@ def pairs_key(model, data_dir, split: str, window_stride: int, device="cpu", **k
         "window_stride": int(window_stride),
         "device": torch.device(device).type,
         **{k: kwargs[k] for k in CONTENT_ARGS if k in kwargs},
+        "format": PAIRS_FORMAT,
     }
 
 

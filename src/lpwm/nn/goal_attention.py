@@ -1,0 +1,67 @@
+"""A goal path for the latent policy's head (not in the paper or the reference; the switch
+`WorldConfig.policy_goal_attention`, default off).
+
+In the reference the goal image reaches the context module only as an AdaLN condition: goal
+token m, projected, is added to the condition of particle token m (`lpwm.context`). The goal's
+cube therefore modulates whichever token sits at the goal's patch, not the token where the cube
+is now, and only the backbone's attention can carry it across. On the pusher the latent policy
+of such a model hardly uses its goal: with another episode's goal image its decoded actions
+move by 0.27 against GCBC's 0.64 (docs/policy-measured.md).
+
+`GoalAttention` refines the backbone token h_t of every particle before the prior head reads
+it: each token attends to all of the goal's projected tokens (cross-attention), then to the
+other tokens of its frame (self-attention), then passes an MLP; three pre-norm residual
+branches. Their output projections start at zero, so that a trained world model given the
+module (`lpwm policy ground --goal-attention`) starts from exactly its own latent policy.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class GoalAttention(nn.Module):
+    """h [B, F, n, D] (backbone tokens, one set per frame) and goal tokens g [B, 1, n_g, D] (or
+    None: the cross-attention is skipped) -> refined tokens [B, F, n, D]. D % heads == 0."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"GoalAttention: heads={heads} must divide dim={dim}")
+        self.heads = heads
+        self.norm_q, self.norm_goal = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.q, self.kv, self.cross_out = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
+        self.norm_self = nn.LayerNorm(dim)
+        self.qkv, self.self_out = nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
+        self.norm_mlp = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+        for out in (self.cross_out, self.self_out, self.mlp[-1]):
+            nn.init.zeros_(out.weight)
+            nn.init.zeros_(out.bias)
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """[N, L, D] -> [N, heads, L, D/heads]."""
+        n, l, d = x.shape
+        return x.view(n, l, self.heads, d // self.heads).transpose(1, 2)
+
+    def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        y = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
+        return y.transpose(1, 2).flatten(2)
+
+    def forward(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None) -> torch.Tensor:
+        b, f, n, d = h.shape
+        x = h.reshape(b * f, n, d)
+        if goal is not None:
+            if goal.shape[0] != b or goal.shape[-1] != d:
+                raise ValueError(f"GoalAttention: goal tokens {list(goal.shape)} do not fit "
+                                 f"tokens {list(h.shape)} (expected [{b}, 1, n_g, {d}])")
+            g = goal.reshape(b, 1, -1, d).expand(b, f, -1, d).reshape(b * f, -1, d)
+            k, v = self.kv(self.norm_goal(g)).chunk(2, dim=-1)
+            x = x + self.cross_out(self._attend(self.q(self.norm_q(x)), k, v))
+        q, k, v = self.qkv(self.norm_self(x)).chunk(3, dim=-1)
+        x = x + self.self_out(self._attend(q, k, v))
+        x = x + self.mlp(self.norm_mlp(x))
+        return x.view(b, f, n, d)
