@@ -135,3 +135,32 @@ def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path
     train_mapping(plain, plain_cfg, dataset, p2, steps=1, batch_size=4, ckpt_every=1, progress=False)
     with pytest.raises(ValueError, match="goal-conditioned"):
         ground_latent_policy(p2, dataset, tmp_path / "g3", steps=1, progress=False, goal_attention=True)
+
+
+def test_a_world_model_trains_with_the_switch_on():
+    """Trained from the start (`--set model.world.policy_goal_attention=true`): the ELBO's
+    context KL reaches the goal path, and a rollout in policy mode runs with the KV cache."""
+    from lpwm.config import LossConfig
+    from lpwm.world_model import build_model
+    from test_conditioning import random_batch, small_model_config, train_steps
+
+    torch.manual_seed(0)
+    model = build_model(small_model_config(goal_condition=True, policy_goal_attention=True))
+    batch = random_batch(2, 4, goal=True)
+    loss, _ = model.compute_loss(batch, LossConfig())
+    loss.backward()
+    grads = [p.grad for p in model.context.prior_goal_attn.parameters()]
+    assert all(g is not None for g in grads) and any(g.abs().sum() > 0 for g in grads)
+    model.zero_grad()
+    losses = train_steps(model, batch, steps=4)
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+    from lpwm.rollout import rollout
+
+    model.eval()
+    _randomise(model.context.prior_goal_attn, seed=4)
+    clip, goal = batch.images()[:, :, 0], batch.goal_images()[:, 0]
+    with torch.no_grad():
+        args = (model, clip, 2, 4, "policy", True, None, None, goal)
+        cached, plain = rollout(*args, use_cache=True), rollout(*args, use_cache=False)
+    torch.testing.assert_close(cached.z_context, plain.z_context)
+    torch.testing.assert_close(cached.frames, plain.frames)
