@@ -1,4 +1,4 @@
-"""The latent policy's goal path (`lpwm.nn.goal_attention`, `world.policy_goal_attention`,
+"""The latent policy's goal path (`lpwm.nn.goal_attention`, `world.policy_goal_layers`,
 `lpwm policy ground --goal-attention`): it starts as the identity, it makes the prior (and only
 the prior) depend on where the goal's particles are, the grounding pairs see the same head as
 the world model's own pass, and a grounded folder loads and plans. Tiny untrained models."""
@@ -50,19 +50,19 @@ def test_goal_attention_starts_as_the_identity():
 
 def test_the_switch_leaves_a_trained_model_unchanged_until_trained():
     plain, _ = micro_world()
-    switched, _ = micro_world(extra=["model.world.policy_goal_attention=true"])
+    switched, _ = micro_world(extra=["model.world.policy_goal_layers=1"])
     missing, unexpected = switched.load_state_dict(plain.state_dict(), strict=False)
     assert not unexpected and missing and all(k.startswith("context.prior_goal_attn.") for k in missing)
     a, b = _context_out(plain), _context_out(switched)
     for f in ("post_mu", "post_logvar", "prior_mu", "prior_logvar"):
         torch.testing.assert_close(getattr(b, f), getattr(a, f))
-    with pytest.raises(ConfigError, match="policy_goal_attention"):
-        micro_world(goal=False, extra=["model.world.policy_goal_attention=true"])
+    with pytest.raises(ConfigError, match="policy_goal_layers"):
+        micro_world(goal=False, extra=["model.world.policy_goal_layers=1"])
 
 
 def _switched_copy(plain):
     """The switched world model with `plain`'s weights and a random (trained-like) goal path."""
-    world, _ = micro_world(extra=["model.world.policy_goal_attention=true"])
+    world, _ = micro_world(extra=["model.world.policy_goal_layers=1"])
     world.load_state_dict(plain.state_dict(), strict=False)
     _randomise(world.context.prior_goal_attn)
     return world
@@ -84,7 +84,7 @@ def test_a_trained_goal_path_moves_the_prior_with_the_goal_only():
 def test_grounding_pairs_see_the_world_models_own_head(dataset):
     """PriorHead on the view-major pairs (h, each episode's goal tokens) gives the latent
     policy's means that the switched world model computes in its own pass."""
-    world, _ = micro_world(extra=["model.world.policy_goal_attention=true"])
+    world, _ = micro_world(extra=["model.world.policy_goal_layers=1"])
     _randomise(world.context.prior_goal_attn)
     pairs = latent_action_pairs(world, dataset, "train", progress=False, latents="both",
                                 prior_inputs=True)
@@ -108,11 +108,11 @@ def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path
                   mapping={"dim": 32, "heads": 2}, progress=False)
     out = tmp_path / "g"
     r = ground_latent_policy(pol, dataset, out, steps=40, batch_size=16, lr=3e-3, ckpt_every=20,
-                             window_stride=1, progress=False, goal_attention=True)
+                             window_stride=1, progress=False, goal_attention=2)
     assert r.extra["val_means"] != r.extra["before_means"]
     w2, m2, meta = load_lpwm_policy(out)
-    assert meta["grounding"]["goal_attention"] is True
-    assert w2.cfg.world.policy_goal_attention and w2.context.prior_goal_attn is not None
+    assert meta["grounding"]["goal_attention"] == 2
+    assert w2.cfg.world.policy_goal_layers == 2 and len(w2.context.prior_goal_attn.blocks) == 2
     old, new = world.state_dict(), w2.state_dict()
     added = set(new) - set(old)
     assert added and all(k.startswith("context.prior_goal_attn.") for k in added)
@@ -134,18 +134,18 @@ def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path
     p2 = tmp_path / "pol-nogoal"
     train_mapping(plain, plain_cfg, dataset, p2, steps=1, batch_size=4, ckpt_every=1, progress=False)
     with pytest.raises(ValueError, match="goal-conditioned"):
-        ground_latent_policy(p2, dataset, tmp_path / "g3", steps=1, progress=False, goal_attention=True)
+        ground_latent_policy(p2, dataset, tmp_path / "g3", steps=1, progress=False, goal_attention=2)
 
 
 def test_a_world_model_trains_with_the_switch_on():
-    """Trained from the start (`--set model.world.policy_goal_attention=true`): the ELBO's
+    """Trained from the start (`--set model.world.policy_goal_layers=2`): the ELBO's
     context KL reaches the goal path, and a rollout in policy mode runs with the KV cache."""
     from lpwm.config import LossConfig
     from lpwm.world_model import build_model
     from test_conditioning import random_batch, small_model_config, train_steps
 
     torch.manual_seed(0)
-    model = build_model(small_model_config(goal_condition=True, policy_goal_attention=True))
+    model = build_model(small_model_config(goal_condition=True, policy_goal_layers=2))
     batch = random_batch(2, 4, goal=True)
     loss, _ = model.compute_loss(batch, LossConfig())
     loss.backward()

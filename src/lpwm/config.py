@@ -108,9 +108,10 @@ class WorldConfig:
     language_dim: int = 0  # 0 = no language conditioning
     language_max_len: int = 32
     goal_condition: bool = False
-    # the latent policy's head also attends to the goal's particle tokens (lpwm.nn.goal_attention;
-    # not in the reference, whose goal enters only as a per-index AdaLN condition)
-    policy_goal_attention: bool = False
+    # > 0: the latent policy's head first passes that many GoalAttention blocks, which attend to
+    # the goal's particle tokens (lpwm.nn.goal_attention; not in the reference, whose goal
+    # enters only as a per-index AdaLN condition)
+    policy_goal_layers: int = 0
     # key padding mask on the language tokens (padded tokens cannot influence particle tokens);
     # False reproduces the reference, which has no mask
     language_padding_mask: bool = True
@@ -132,9 +133,11 @@ class WorldConfig:
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"{prefix}.dropout={self.dropout} must be in [0, 1)")
         _choice(self, prefix, "ctx_pool", ["none", "mean", "attn"])
-        if self.policy_goal_attention and (not self.goal_condition or self.ctx_pool != "none"):
-            raise ConfigError(f"{prefix}.policy_goal_attention=true needs {prefix}.goal_condition"
-                              f"=true and {prefix}.ctx_pool=none (per-particle latent actions)")
+        if self.policy_goal_layers < 0:
+            raise ConfigError(f"{prefix}.policy_goal_layers={self.policy_goal_layers} must be >= 0")
+        if self.policy_goal_layers and (not self.goal_condition or self.ctx_pool != "none"):
+            raise ConfigError(f"{prefix}.policy_goal_layers > 0 needs {prefix}.goal_condition=true "
+                              f"and {prefix}.ctx_pool=none (per-particle latent actions)")
         _choice(self, prefix, "pos_embed", ["adaln", "additive"])
         _choice(self, prefix, "text_encoder", ["minilm", "t5", "precomputed"])
 

@@ -26,8 +26,8 @@ Conditioning (paper Appendix "Action/Language/Goal image conditioning"):
   attention's keys, so they cannot change any other token (the temporal attention runs per
   token); False reproduces the reference, which has no mask (reference-spec 6.16);
 - goal image: the goal frame's tokens -> Linear -> RMSNorm -> GELU, added per particle to the
-  condition at every frame. With ``WorldConfig.policy_goal_attention`` (not in the reference)
-  the prior head also reads the goal tokens through `lpwm.nn.goal_attention.GoalAttention`.
+  condition at every frame. With ``WorldConfig.policy_goal_layers`` > 0 (not in the reference)
+  the prior head also reads the goal tokens, through `lpwm.nn.goal_attention`.
 
 Multi-view (V views, model batch folded as b*V + v): the V token sets of a frame are
 concatenated on the token axis, each with its view embedding, so attention spans all views.
@@ -49,7 +49,7 @@ import torch
 from torch import nn
 
 from lpwm.config import ParticleConfig, WorldConfig
-from lpwm.nn.goal_attention import GoalAttention
+from lpwm.nn.goal_attention import GoalAttentionStack
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.tokens import ParticleTokenProjection, TokenPool, patch_origins, split_text
 from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
@@ -142,13 +142,13 @@ class LatentActionModule(nn.Module):
             self.posterior_pool = self.prior_pool = None
         self.posterior_head = nn.Linear(d, 2 * world.context_dim)
         self.prior_head = nn.Linear(d, 2 * world.context_dim)
-        self.prior_goal_attn = (GoalAttention(d, world.ctx_heads)
-                                if world.policy_goal_attention else None)
+        self.prior_goal_attn = (GoalAttentionStack(d, world.ctx_heads, world.policy_goal_layers)
+                                if world.policy_goal_layers else None)
 
     def prior(self, h: torch.Tensor, goal_proj: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The latent policy's head on per-view tokens h [B*V, F, n, D]: [B*V, F, n, 2 d_c]
-        (mean and log-variance), through `GoalAttention` with the goal tokens when built
-        with ``policy_goal_attention``."""
+        (mean and log-variance), through the `GoalAttentionStack` with the goal tokens when
+        built with ``policy_goal_layers`` > 0."""
         if self.prior_goal_attn is not None:
             h = self.prior_goal_attn(h, goal_proj)
         return self.prior_head(h)

@@ -1,5 +1,5 @@
 """A goal path for the latent policy's head (not in the paper or the reference; the switch
-`WorldConfig.policy_goal_attention`, default off).
+`WorldConfig.policy_goal_layers`, default 0 = off).
 
 In the reference the goal image reaches the context module only as an AdaLN condition: goal
 token m, projected, is added to the condition of particle token m (`lpwm.context`). The goal's
@@ -8,11 +8,11 @@ is now, and only the backbone's attention can carry it across. On the pusher the
 of such a model hardly uses its goal: with another episode's goal image its decoded actions
 move by 0.27 against GCBC's 0.64 (docs/policy-measured.md).
 
-`GoalAttention` refines the backbone token h_t of every particle before the prior head reads
-it: each token attends to all of the goal's projected tokens (cross-attention), then to the
+`GoalAttentionStack` (`policy_goal_layers` blocks of `GoalAttention`) refines the backbone
+token h_t of every particle before the prior head reads it. Each block: each token attends to all of the goal's projected tokens (cross-attention), then to the
 other tokens of its frame (self-attention), then passes an MLP; three pre-norm residual
 branches. Their output projections start at zero, so that a trained world model given the
-module (`lpwm policy ground --goal-attention`) starts from exactly its own latent policy.
+module (`lpwm policy ground --goal-attention N`) starts from exactly its own latent policy.
 """
 from __future__ import annotations
 
@@ -65,3 +65,19 @@ class GoalAttention(nn.Module):
         x = x + self.self_out(self._attend(q, k, v))
         x = x + self.mlp(self.norm_mlp(x))
         return x.view(b, f, n, d)
+
+
+class GoalAttentionStack(nn.Module):
+    """`layers` `GoalAttention` blocks in sequence: h [B, F, n, D], goal [B, 1, n_g, D] or None
+    -> [B, F, n, D] (the identity at initialisation)."""
+
+    def __init__(self, dim: int, heads: int, layers: int):
+        super().__init__()
+        if layers < 1:
+            raise ValueError(f"GoalAttentionStack: layers={layers} must be >= 1")
+        self.blocks = nn.ModuleList(GoalAttention(dim, heads) for _ in range(layers))
+
+    def forward(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None) -> torch.Tensor:
+        for block in self.blocks:
+            h = block(h, goal)
+        return h

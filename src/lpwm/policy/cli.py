@@ -163,10 +163,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="use every S-th window offset when computing the training pairs")
     r.add_argument("--pairs-cache", metavar="DIR",
                    help="folder caching the pairs (as in `policy train --pairs-cache`)")
-    r.add_argument("--goal-attention", action="store_true",
-                   help="not in the reference: put a GoalAttention block (the goal's particle "
-                        "tokens as attention keys) in front of the head and train it too "
-                        "(lpwm.nn.goal_attention)")
+    r.add_argument("--goal-attention", type=int, nargs="?", const=1, default=0, metavar="N",
+                   help="not in the reference: put N (default 1) GoalAttention blocks (the goal's "
+                        "particle tokens as attention keys) in front of the head and train them "
+                        "too (lpwm.nn.goal_attention)")
     r.set_defaults(func=run_ground)
 
 

@@ -9,7 +9,7 @@ inverse head's posterior. On the pusher this prior keeps what is common to all m
 which way the stick goes: its means decode no better than a constant action (`lpwm policy
 diagnose`, rows "latent policy means/samples"; docs/policy.md).
 
-What. Everything but the prior head (and, with `goal_attention`, the `GoalAttention` module
+What. Everything but the prior head (and, with `goal_attention`, the goal-attention blocks
 in front of it) stays frozen: encoder, dynamics, the context backbone and the
 inverse head (so the mapping network's inputs do not change) and the mapping network. The
 prior head (the Linear that reads the backbone's token h_t and gives the mean and log-variance
@@ -24,12 +24,12 @@ tokens), which keeps the proposals where the dynamics and the inverse head were 
 result is a policy folder like the input one whose world weights carry the new prior head; the
 controller, `policy eval` and `diagnose` use it unchanged.
 
-goal_attention (not in the reference; `lpwm policy ground --goal-attention`): the head first
-refines h_t with `lpwm.nn.goal_attention.GoalAttention`, which attends to the goal image's
-projected particle tokens and to the other tokens of the frame. Its residual branches start at
-zero, so training starts from the input policy exactly; the folder written records
-`model.world.policy_goal_attention=true` in its world config, and the controller builds the
-world model with the module.
+goal_attention = N > 0 (not in the reference; `lpwm policy ground --goal-attention N`): the head
+first refines h_t with N `lpwm.nn.goal_attention.GoalAttention` blocks, which attend to the goal
+image's projected particle tokens and to the other tokens of the frame. Their residual branches
+start at zero, so training starts from the input policy exactly; the folder written records
+`model.world.policy_goal_layers=N` in its world config, and the controller builds the world
+model with the blocks.
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ from typing import Optional
 
 import torch
 
-from lpwm.nn.goal_attention import GoalAttention
+from lpwm.nn.goal_attention import GoalAttentionStack
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
 from lpwm.policy.mapping import lpwm_policy_from
 from lpwm.policy.pairs_cache import cached_pairs
@@ -57,8 +57,8 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor,
 class PriorHead(torch.nn.Module):
     """The latent policy's head as grounding trains it, on pairs' view-major tokens.
 
-    linear: the world's `prior_head`; goal_attn: its `prior_goal_attn` (a `GoalAttention`) or
-    None. h [S, V*n, D] and goal tokens [S, V*n, D] (or None) -> [S, V*n, 2 d_c], as
+    linear: the world's `prior_head`; goal_attn: its `prior_goal_attn` (a
+    `GoalAttentionStack`) or None. h [S, V*n, D] and goal tokens [S, V*n, D] (or None) -> [S, V*n, 2 d_c], as
     `LatentActionModule.prior` gives per view."""
 
     def __init__(self, linear: torch.nn.Module, goal_attn: Optional[torch.nn.Module] = None,
@@ -155,12 +155,13 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
                          window_stride: int = 4, seed: int = 0, device="auto",
                          ckpt_every: int = 500, progress: bool = True,
                          overwrite: bool = False, pairs_cache: Optional[str] = None,
-                         goal_attention: bool = False) -> FitResult:
+                         goal_attention: int = 0) -> FitResult:
     """Fine-tune the prior head of the LPWM policy folder `policy` on `data_dir` and write the
     grounded policy to `out` (module docstring). Returns the `FitResult`, whose `extra` holds
     the validation errors before ("before_*") and after grounding. pairs_cache: a folder where
-    the pairs are read from or written to (`lpwm.policy.pairs_cache`). goal_attention: add a
-    `GoalAttention` in front of the head (module docstring); a policy that has one keeps it."""
+    the pairs are read from or written to (`lpwm.policy.pairs_cache`). goal_attention: the
+    number of goal-attention blocks to add in front of the head (module docstring); a policy
+    that has them keeps them (0 or the same number)."""
     if Path(out).resolve() == Path(policy).resolve():
         raise ValueError(f"--out {out} is the input policy; write the grounded policy elsewhere")
     out = check_new_folder(out, overwrite)
@@ -175,9 +176,14 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
                          f"(model.world.ctx_pool={world.cfg.world.ctx_pool}); grounding fine-tunes "
                          "the per-particle latent policy head (ctx_pool=none)")
     w = world.cfg.world
+    if goal_attention < 0:
+        raise ValueError(f"goal_attention={goal_attention}: must be >= 0")
     if goal_attention and not w.goal_condition:
         raise ValueError(f"{policy}: --goal-attention needs a goal-conditioned world model "
                          "(model.world.goal_condition=true)")
+    if goal_attention and w.policy_goal_layers not in (0, goal_attention):
+        raise ValueError(f"{policy}: its latent policy already has {w.policy_goal_layers} "
+                         f"goal-attention blocks; --goal-attention {goal_attention} differs")
     for p in list(world.parameters()) + list(mapping.parameters()):
         p.requires_grad_(False)
     state = bool(mapping.cfg.state_dim)
@@ -193,7 +199,7 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
     ctx = world.context
     goal_attn = copy.deepcopy(ctx.prior_goal_attn)
     if goal_attn is None and goal_attention:
-        goal_attn = GoalAttention(w.dim, w.ctx_heads)
+        goal_attn = GoalAttentionStack(w.dim, w.ctx_heads, goal_attention)
     head = PriorHead(copy.deepcopy(ctx.prior_head), goal_attn, world.cfg.particles.n_views).to(dev)
     for p in head.parameters():
         p.requires_grad_(True)
@@ -224,14 +230,14 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
 
     if goal_attn is not None:  # the folder's world model is built with the module
         world_meta = copy.deepcopy(meta["world"])
-        world_meta["config"]["model"]["world"]["policy_goal_attention"] = True
+        world_meta["config"]["model"]["world"]["policy_goal_layers"] = len(goal_attn.blocks)
         meta = {**meta, "world": world_meta}
     grounded = {**meta, "grounding": {
         "from": str(Path(policy).resolve()), "data": str(Path(data_dir).resolve()),
         "split": split, "val_split": val_split, "pairs": len(train["h"]),
         "window_stride": window_stride, "steps": steps, "batch_size": batch_size, "lr": lr,
         "kl_weight": kl_weight, "sample": sample, "weight_decay": weight_decay, "seed": seed,
-        "goal_attention": goal_attn is not None}}
+        "goal_attention": 0 if goal_attn is None else len(goal_attn.blocks)}}
 
     def save_fn(step: int, record: dict) -> None:
         world_sd = {**weights["world"], **{k: v.detach().cpu() for k, v in head.world_state().items()}}
