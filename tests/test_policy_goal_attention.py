@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from lpwm.config import ConfigError
-from lpwm.nn.goal_attention import GoalAttention
+from lpwm.nn.goal_attention import GoalAttention, GoalAttentionStack
 from lpwm.policy.controller import ControllerConfig, LPWMController
 from lpwm.policy.grounding import PriorHead, PriorObjective, batch_of, ground_latent_policy
 from lpwm.policy.mapping import load_lpwm_policy, train_mapping
@@ -44,6 +44,8 @@ def test_goal_attention_starts_as_the_identity():
     m = GoalAttention(32, 4)
     h, g = torch.randn(3, 2, 5, 32), torch.randn(3, 1, 6, 32)
     assert torch.equal(m(h, g), h) and torch.equal(m(h, None), h)
+    stack = GoalAttentionStack(32, 4, 2)
+    assert torch.equal(stack(h, g, torch.randn(3, 2, 5, 3)), h)
     with pytest.raises(ValueError, match="goal tokens"):
         m(h, torch.randn(2, 1, 6, 32))
 
@@ -87,14 +89,16 @@ def test_grounding_pairs_see_the_world_models_own_head(dataset):
     world, _ = micro_world(extra=["model.world.policy_goal_layers=1"])
     _randomise(world.context.prior_goal_attn)
     pairs = latent_action_pairs(world, dataset, "train", progress=False, latents="both",
-                                prior_inputs=True)
+                                prior_inputs=True, state=True)
     assert pairs["goal_proj"].shape == (3, 17, world.cfg.world.dim)  # 3 episodes
     assert pairs["episode"].shape == (len(pairs["z"]),) and set(pairs["episode"].tolist()) == {0, 1, 2}
     ctx = world.context
     head = PriorHead(ctx.prior_head, ctx.prior_goal_attn)
     b = batch_of(pairs, torch.arange(len(pairs["z"])), "cpu")
-    mu, _ = PriorObjective(head, None, 0.1).proposals(b["h"], b["goal"])
+    mu, _ = PriorObjective(head, None, 0.1).proposals(b["h"], b["goal"], b["state"])
     torch.testing.assert_close(mu, pairs["z_policy"])
+    # the particle state is read: without it the means differ
+    assert not torch.allclose(PriorObjective(head, None, 0.1).proposals(b["h"], b["goal"])[0], mu)
     # with no goal path the pairs' goals are not used, as before
     plain, _ = micro_world()
     p2 = latent_action_pairs(plain, dataset, "train", progress=False, latents="both", prior_inputs=True)

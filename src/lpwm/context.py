@@ -49,7 +49,7 @@ import torch
 from torch import nn
 
 from lpwm.config import ParticleConfig, WorldConfig
-from lpwm.nn.goal_attention import GoalAttentionStack
+from lpwm.nn.goal_attention import GoalAttentionStack, particle_state
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.tokens import ParticleTokenProjection, TokenPool, patch_origins, split_text
 from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
@@ -145,12 +145,13 @@ class LatentActionModule(nn.Module):
         self.prior_goal_attn = (GoalAttentionStack(d, world.ctx_heads, world.policy_goal_layers)
                                 if world.policy_goal_layers else None)
 
-    def prior(self, h: torch.Tensor, goal_proj: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def prior(self, h: torch.Tensor, goal_proj: Optional[torch.Tensor] = None,
+              state: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The latent policy's head on per-view tokens h [B*V, F, n, D]: [B*V, F, n, 2 d_c]
-        (mean and log-variance), through the `GoalAttentionStack` with the goal tokens when
-        built with ``policy_goal_layers`` > 0."""
+        (mean and log-variance), through the `GoalAttentionStack` with the goal tokens and the
+        particle state [B*V, F, n, 3] when built with ``policy_goal_layers`` > 0."""
         if self.prior_goal_attn is not None:
-            h = self.prior_goal_attn(h, goal_proj)
+            h = self.prior_goal_attn(h, goal_proj, state)
         return self.prior_head(h)
 
     def tokens(self, *latents: torch.Tensor) -> torch.Tensor:
@@ -198,9 +199,11 @@ class LatentActionModule(nn.Module):
             return x + pe + self.frame_embeddings[:, start:start + f], c, key_mask
         return x, (pe if c is None else c + pe), key_mask
 
-    def decode(self, h: torch.Tensor, goal_proj: Optional[torch.Tensor] = None) -> ContextOut:
+    def decode(self, h: torch.Tensor, goal_proj: Optional[torch.Tensor] = None,
+               state: Optional[torch.Tensor] = None) -> ContextOut:
         """Heads on transformer outputs h [B, F, V*n (+K), D] -> `ContextOut` with
-        [B*V, F, n, d_c] fields ([B*V, F, 1, d_c] with ``ctx_pool``)."""
+        [B*V, F, n, d_c] fields ([B*V, F, 1, d_c] with ``ctx_pool``). state: per-view particle
+        states [B*V, F, n, 3] for the goal-attention head (`prior`)."""
         h = h[:, :, :self.n_views * self.n_tokens]  # drop text tokens
         if self.posterior_pool is not None:  # one global latent action per frame, all views
             post = self.posterior_head(self.posterior_pool(h))
@@ -211,7 +214,7 @@ class LatentActionModule(nn.Module):
         else:
             if self.n_views > 1:
                 h = split_views(h, self.n_views)
-            post, prior = self.posterior_head(h), self.prior(h, goal_proj)
+            post, prior = self.posterior_head(h), self.prior(h, goal_proj, state)
         post_mu, post_logvar = post.chunk(2, dim=-1)
         prior_mu, prior_logvar = prior.chunk(2, dim=-1)
         return ContextOut(post_mu, post_logvar, prior_mu, prior_logvar, goal_proj)
@@ -226,16 +229,19 @@ class LatentActionModule(nn.Module):
 
     def run(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None, lang=None,
             goal_proj: Optional[torch.Tensor] = None, cache: Optional[KVCache] = None,
-            lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
+            lang_mask: Optional[torch.Tensor] = None,
+            state: Optional[torch.Tensor] = None) -> ContextOut:
         """One causal pass over per-view tokens x [B*V, F, n, D] (`forward` of the subclasses)."""
-        return self.decode(self.features(x, actions, lang, goal_proj, cache, lang_mask), goal_proj)
+        return self.decode(self.features(x, actions, lang, goal_proj, cache, lang_mask), goal_proj,
+                           state)
 
     def run_step(self, x: torch.Tensor, cache: KVCache, actions: Optional[torch.Tensor] = None,
                  lang=None, goal_proj: Optional[torch.Tensor] = None,
-                 lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
+                 lang_mask: Optional[torch.Tensor] = None,
+                 state: Optional[torch.Tensor] = None) -> ContextOut:
         """`run` for one new frame x [B*V, 1, n, D] after the frames held in `cache`."""
         x, c, key_mask = self.condition(x, actions, lang, goal_proj, lang_mask, start=cache.length)
-        return self.decode(self.pte.step(x, c, cache, key_mask=key_mask), goal_proj)
+        return self.decode(self.pte.step(x, c, cache, key_mask=key_mask), goal_proj, state)
 
 
 class ContextModule(LatentActionModule):
@@ -295,7 +301,7 @@ class ContextModule(LatentActionModule):
         Returns `ContextOut` with [B*V, F, M+1, d_c] fields ([B*V, F, 1, d_c] with ctx_pool).
         """
         return self.run(self.tokens(pos, scale, transp, depth, feat, bg), actions, lang,
-                        goal_proj, cache, lang_mask)
+                        goal_proj, cache, lang_mask, self.head_state(pos, transp))
 
     def step(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
              depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, cache: KVCache,
@@ -306,4 +312,9 @@ class ContextModule(LatentActionModule):
         (a `KVCache()` to start); equals the last frame of `forward` over all frames.
         The frame index is cache.length, so rebuild the cache when a window slides."""
         return self.run_step(self.tokens(pos, scale, transp, depth, feat, bg), cache, actions,
-                             lang, goal_proj, lang_mask)
+                             lang, goal_proj, lang_mask, self.head_state(pos, transp))
+
+    def head_state(self, pos: torch.Tensor, transp: torch.Tensor) -> Optional[torch.Tensor]:
+        """The particle state [B*V, F, M+1, 3] that the goal-attention head reads (None without
+        one)."""
+        return None if self.prior_goal_attn is None else particle_state(pos, transp)

@@ -9,7 +9,10 @@ of such a model hardly uses its goal: with another episode's goal image its deco
 move by 0.27 against GCBC's 0.64 (docs/policy-measured.md).
 
 `GoalAttentionStack` (`policy_goal_layers` blocks of `GoalAttention`) refines the backbone
-token h_t of every particle before the prior head reads it. Each block: each token attends to all of the goal's projected tokens (cross-attention), then to the
+token h_t of every particle before the prior head reads it. It first adds a linear embedding of
+the particle's own state at t (position and transparency, `particle_state`; the backbone's
+tokens carry it poorly: a throwaway regression from h_t and the goal tokens to the action
+reached a validation L1 of 0.905 after 500 steps, 0.780 with the state added). Each block: each token attends to all of the goal's projected tokens (cross-attention), then to the
 other tokens of its frame (self-attention), then passes an MLP; three pre-norm residual
 branches. Their output projections start at zero, so that a trained world model given the
 module (`lpwm policy ground --goal-attention N`) starts from exactly its own latent policy.
@@ -67,17 +70,37 @@ class GoalAttention(nn.Module):
         return x.view(b, f, n, d)
 
 
+def particle_state(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
+    """Per-token particle state: pos [B, F, M, 2] and transp [B, F, M, 1] -> [B, F, M+1, 3] =
+    (position, transparency) per particle and zeros for the background token (last, as in the
+    context module's tokens and latent actions). Read by the goal-attention head and by a
+    state-aware mapping network (`MappingConfig.state_dim=3`), where it says where the particle
+    is whose latent action says that it switches on or moves."""
+    x = torch.cat([pos, transp], -1)
+    return torch.cat([x, x.new_zeros(*x.shape[:-2], 1, x.shape[-1])], -2)
+
+
+STATE_DIM = 3  # values per token of `particle_state`
+
+
 class GoalAttentionStack(nn.Module):
-    """`layers` `GoalAttention` blocks in sequence: h [B, F, n, D], goal [B, 1, n_g, D] or None
-    -> [B, F, n, D] (the identity at initialisation)."""
+    """`layers` `GoalAttention` blocks in sequence, after adding Linear(state) to the tokens:
+    h [B, F, n, D], goal [B, 1, n_g, D] or None, state [B, F, n, 3] (`particle_state`) or None
+    -> [B, F, n, D] (the identity at initialisation: the state embedding starts at zero)."""
 
     def __init__(self, dim: int, heads: int, layers: int):
         super().__init__()
         if layers < 1:
             raise ValueError(f"GoalAttentionStack: layers={layers} must be >= 1")
+        self.state_in = nn.Linear(STATE_DIM, dim)
+        nn.init.zeros_(self.state_in.weight)
+        nn.init.zeros_(self.state_in.bias)
         self.blocks = nn.ModuleList(GoalAttention(dim, heads) for _ in range(layers))
 
-    def forward(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None,
+                state: Optional[torch.Tensor] = None) -> torch.Tensor:
+        if state is not None:
+            h = h + self.state_in(state)
         for block in self.blocks:
             h = block(h, goal)
         return h

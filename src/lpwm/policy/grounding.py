@@ -58,20 +58,24 @@ class PriorHead(torch.nn.Module):
     """The latent policy's head as grounding trains it, on pairs' view-major tokens.
 
     linear: the world's `prior_head`; goal_attn: its `prior_goal_attn` (a
-    `GoalAttentionStack`) or None. h [S, V*n, D] and goal tokens [S, V*n, D] (or None) -> [S, V*n, 2 d_c], as
-    `LatentActionModule.prior` gives per view."""
+    `GoalAttentionStack`) or None. h [S, V*n, D], goal tokens [S, V*n, D] and particle states
+    [S, V*n, 3] (each or None) -> [S, V*n, 2 d_c], as `LatentActionModule.prior` gives per
+    view."""
 
     def __init__(self, linear: torch.nn.Module, goal_attn: Optional[torch.nn.Module] = None,
                  n_views: int = 1):
         super().__init__()
         self.linear, self.goal_attn, self.n_views = linear, goal_attn, n_views
 
-    def forward(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None,
+                state: Optional[torch.Tensor] = None) -> torch.Tensor:
         if self.goal_attn is not None:
             s, n, d = h.shape
-            per_view = (s * self.n_views, 1, n // self.n_views, d)  # views major -> batch
-            g = None if goal is None else goal.reshape(per_view)
-            h = self.goal_attn(h.reshape(per_view), g).reshape(s, n, d)
+
+            def per_view(x):  # [S, V*n, .] (views major) -> [S*V, 1, n, .]
+                return None if x is None else x.reshape(s * self.n_views, 1, n // self.n_views, -1)
+
+            h = self.goal_attn(per_view(h), per_view(goal), per_view(state)).reshape(s, n, d)
         return self.linear(h)
 
     def world_state(self) -> dict[str, torch.Tensor]:
@@ -94,10 +98,11 @@ class PriorObjective:
     def __init__(self, head: torch.nn.Module, mapping, kl_weight: float, loss: str = "l1"):
         self.head, self.mapping, self.kl_weight, self.loss = head, mapping, kl_weight, loss
 
-    def proposals(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Prior mean and log-variance [S, N, d_c] of backbone tokens h [S, N, D]."""
-        out = self.head(h, goal) if isinstance(self.head, PriorHead) else self.head(h)
+    def proposals(self, h: torch.Tensor, goal: Optional[torch.Tensor] = None,
+                  state: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prior mean and log-variance [S, N, d_c] of backbone tokens h [S, N, D] (with the goal
+        tokens and particle states [S, N, 3] for a goal-attention head)."""
+        out = self.head(h, goal, state) if isinstance(self.head, PriorHead) else self.head(h)
         mu, logvar = out.chunk(2, dim=-1)
         return mu, logvar
 
@@ -109,7 +114,7 @@ class PriorObjective:
                  gen: Optional[torch.Generator] = None) -> tuple[torch.Tensor, dict[str, float]]:
         """(loss, {"action": its action error, "kl": its mean context KL}) on a batch of pairs;
         sample: decode one reparameterised sample per pair (drawn with `gen`), else the means."""
-        mu, logvar = self.proposals(batch["h"], batch.get("goal"))
+        mu, logvar = self.proposals(batch["h"], batch.get("goal"), batch.get("state"))
         z = mu
         if sample:
             eps = torch.randn(mu.shape, generator=gen, device="cpu").to(mu.device)
@@ -186,7 +191,8 @@ def ground_latent_policy(policy, data_dir, out, *, steps: int = 2000, batch_size
                          f"goal-attention blocks; --goal-attention {goal_attention} differs")
     for p in list(world.parameters()) + list(mapping.parameters()):
         p.requires_grad_(False)
-    state = bool(mapping.cfg.state_dim)
+    # particle states: for a state-aware mapping, and for the goal-attention head
+    state = bool(mapping.cfg.state_dim) or bool(goal_attention) or world.context.prior_goal_attn is not None
     kw = dict(device=dev, progress=progress, state=state, prior_inputs=True)
     train = cached_pairs(pairs_cache, world, data_dir, split, window_stride, **kw)
     val = None

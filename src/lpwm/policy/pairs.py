@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from lpwm.nn.goal_attention import STATE_DIM, particle_state  # noqa: F401 (re-exported)
+
 STATE_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")  # ContextModule order
 
 # ------------------------------------------------------------------------- frozen LPWM helpers
@@ -184,7 +186,7 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
             # posterior at frame t+1 and the prior at frame t are the latent action of t -> t+1
             ctx = model.context
             h = ctx.features(ctx.tokens(*(win[k] for k in STATE_KEYS)), goal_proj=g)
-            c = ctx.decode(h, g)
+            c = ctx.decode(h, g, ctx.head_state(win["z_pos"], win["z_transp"]))
             m = torch.stack([valid[o + 1:o + W] for o in offs])
             if latents != "policy":
                 zs.append(view_major(c.post_mu[:, 1:], V).cpu()[m])  # [n, W-1, N, d_c] -> [s, N, d_c]
@@ -223,17 +225,3 @@ def particle_changes(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
     transp [B, F, M, 1] (posterior means) -> [B, F-1, M, 6] = (position at t, its change to
     t+1, transparency at t and at t+1). Input of the particle probe (`train_mapping`)."""
     return torch.cat([pos[:, :-1], pos[:, 1:] - pos[:, :-1], transp[:, :-1], transp[:, 1:]], -1)
-
-
-STATE_DIM = 3  # values per token of `particle_state`
-
-
-def particle_state(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:
-    """The particle state a state-aware mapping network sees beside each latent action:
-    pos [B, F, M, 2] and transp [B, F, M, 1] -> [B, F, M+1, 3] = (position, transparency) per
-    particle and zeros for the background token (last, as in the latent actions). Where a
-    latent action says that a particle switches on or moves, the state says where it is:
-    the two together locate the motion that the latent action alone leaves ambiguous
-    (docs/policy-measured.md)."""
-    x = torch.cat([pos, transp], -1)
-    return torch.cat([x, x.new_zeros(*x.shape[:-2], 1, x.shape[-1])], -2)
