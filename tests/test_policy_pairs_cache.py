@@ -113,3 +113,27 @@ def test_cli_policy_train_and_ground_share_a_cache_folder(dataset, tmp_path, cap
     assert lpwm_main(["policy", "ground", str(tmp_path / "p1"), "--out", str(tmp_path / "g2"), *common]) == 0
     assert capsys.readouterr().out.count("read from the cache") == 2
     assert len(list(cache.glob("pairs-*.safetensors"))) == 4
+
+
+def test_the_config_part_of_the_key_ignores_fields_at_their_defaults(dataset):
+    """Fields at their defaults (as a field added to lpwm later would be) leave the key alone;
+    a field that differs from its default, nested or a list, changes it."""
+    from dataclasses import dataclass, field
+
+    @dataclass
+    class Inner:
+        a: int = 1
+        b: list = field(default_factory=lambda: [1, 2])
+
+    @dataclass
+    class Outer:
+        inner: Inner = field(default_factory=Inner)
+        c: str = "x"
+
+    assert pc.non_default_fields(Outer()) == {}
+    assert pc.non_default_fields(Outer(Inner(b=[3]), c="y")) == {"inner": {"b": [3]}, "c": "y"}
+    world, _ = micro_world()
+    key = pc.pairs_key(world, dataset, "train", 1)
+    assert "policy_goal_layers" not in json.dumps(pc.non_default_fields(world.cfg))
+    world.cfg.world.dropout += 0.05  # the same weights under another config
+    assert pc.pairs_key(world, dataset, "train", 1)["world_config"] != key["world_config"]

@@ -8,12 +8,12 @@ policy on the same pairs:
 
     CACHE/pairs-<sha12>.safetensors    the tensors of one call, and its key as metadata
 
-The key holds the SHA-256 of the world model's weights and of its config, the data folder's
-resolved path and the SHA-256 of its `index.json`, the split and the settings that change the
-pairs (window stride, latents, particles, state, prior inputs, device type), and the version of
-the pairs' contents (`PAIRS_FORMAT`). A file whose stored
-key differs from the one asked for is never used. Files are written atomically (a temporary
-file, then a rename) and read without executing code (safetensors).
+The key holds the SHA-256 of the world model's weights and of its config (the fields that
+differ from their defaults, `non_default_fields`), the data folder's resolved path and the
+SHA-256 of its `index.json`, the split, the settings that change the pairs (window stride,
+latents, particles, state, prior inputs, device type) and the version of the pairs' contents
+(`PAIRS_FORMAT`). A file whose stored key differs from the one asked for is never used. Files
+are written atomically (a temporary file, then a rename) and read without executing code (safetensors).
 """
 from __future__ import annotations
 
@@ -36,6 +36,29 @@ CONTENT_ARGS = ("latents", "particles", "state", "prior_inputs")  # kwargs that 
 PAIRS_FORMAT = 2
 
 
+def non_default_fields(cfg) -> dict:
+    """The fields of a (nested) config dataclass that differ from their defaults, as a nested
+    dict. The cache key hashes this, so that a config field added to lpwm later, at a default
+    that keeps the old behaviour, does not invalidate the cache files of earlier runs."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            sub = non_default_fields(value)
+            if sub:
+                out[f.name] = sub
+            continue
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = dataclasses.MISSING
+        if value != default:
+            out[f.name] = value
+    return out
+
+
 def world_sha256(model) -> str:
     """SHA-256 of the world model's weights as a policy folder stores them (`state_bytes`)."""
     return hashlib.sha256(state_bytes(model.state_dict())).hexdigest()
@@ -46,7 +69,7 @@ def pairs_key(model, data_dir, split: str, window_stride: int, device="cpu", **k
     index = Path(data_dir) / "index.json"
     if not index.is_file():
         raise FileNotFoundError(f"{data_dir}: no index.json (not an lpwm dataset folder)")
-    cfg = json.dumps(dataclasses.asdict(model.cfg), sort_keys=True, default=str)
+    cfg = json.dumps(non_default_fields(model.cfg), sort_keys=True, default=str)
     return {
         "world": world_sha256(model),
         "world_config": hashlib.sha256(cfg.encode()).hexdigest(),
