@@ -168,3 +168,23 @@ def test_a_world_model_trains_with_the_switch_on():
         cached, plain = rollout(*args, use_cache=True), rollout(*args, use_cache=False)
     torch.testing.assert_close(cached.z_context, plain.z_context)
     torch.testing.assert_close(cached.frames, plain.frames)
+
+
+def test_cli_ground_goal_attention(dataset, tmp_path):
+    from lpwm.cli import main as lpwm_main
+
+    world, cfg = micro_world()
+    pol = tmp_path / "pol"
+    train_mapping(world, cfg, dataset, pol, steps=2, batch_size=8, ckpt_every=2, with_state=True,
+                  mapping={"dim": 32, "heads": 2}, progress=False)
+    out = tmp_path / "g"
+    assert lpwm_main(["policy", "ground", str(pol), "--data", str(dataset), "--out", str(out),
+                      "--steps", "2", "--batch-size", "4", "--window-stride", "1",
+                      "--goal-attention", "2", "--no-progress"]) == 0
+    w2, _, meta = load_lpwm_policy(out)
+    assert meta["world"]["config"]["model"]["world"]["policy_goal_layers"] == 2
+    assert len(w2.context.prior_goal_attn.blocks) == 2
+    # a folder with two blocks refuses another number
+    assert lpwm_main(["policy", "ground", str(out), "--data", str(dataset), "--out",
+                      str(tmp_path / "g3"), "--steps", "1", "--goal-attention", "3",
+                      "--no-progress"]) != 0
