@@ -105,11 +105,16 @@ def test_grounding_pairs_see_the_world_models_own_head(dataset):
     torch.testing.assert_close(PriorHead(plain.context.prior_head)(p2["h"]).chunk(2, -1)[0], p2["z_policy"])
 
 
-def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path):
+def _state_policy(dataset, folder, steps: int):
+    """A state-aware policy folder on the untrained goal-conditioned micro world: (world, folder)."""
     world, cfg = micro_world()
-    pol = tmp_path / "pol"
-    train_mapping(world, cfg, dataset, pol, steps=4, batch_size=8, ckpt_every=4, with_state=True,
-                  mapping={"dim": 32, "heads": 2}, progress=False)
+    train_mapping(world, cfg, dataset, folder, steps=steps, batch_size=8, ckpt_every=steps,
+                  with_state=True, mapping={"dim": 32, "heads": 2}, progress=False)
+    return world, folder
+
+
+def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path):
+    world, pol = _state_policy(dataset, tmp_path / "pol", 4)
     out = tmp_path / "g"
     r = ground_latent_policy(pol, dataset, out, steps=40, batch_size=16, lr=3e-3, ckpt_every=20,
                              window_stride=1, progress=False, goal_attention=2)
@@ -173,10 +178,7 @@ def test_a_world_model_trains_with_the_switch_on():
 def test_cli_ground_goal_attention(dataset, tmp_path):
     from lpwm.cli import main as lpwm_main
 
-    world, cfg = micro_world()
-    pol = tmp_path / "pol"
-    train_mapping(world, cfg, dataset, pol, steps=2, batch_size=8, ckpt_every=2, with_state=True,
-                  mapping={"dim": 32, "heads": 2}, progress=False)
+    _, pol = _state_policy(dataset, tmp_path / "pol", 2)
     out = tmp_path / "g"
     assert lpwm_main(["policy", "ground", str(pol), "--data", str(dataset), "--out", str(out),
                       "--steps", "2", "--batch-size", "4", "--window-stride", "1",
