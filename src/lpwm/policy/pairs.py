@@ -196,7 +196,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
                 parts.append(view_major(particle_changes(win["z_pos"], win["z_transp"]), V).cpu()[m])
             if prior_inputs:  # h is already view-major ([n, W, V*(M+1), D])
                 hs.append(h[:, :-1, :n_tok].cpu()[m])
-                eps.append(torch.full((int(m.sum()),), len(gps) - 1, dtype=torch.long))
+                if gp is not None:  # each pair's episode, an index into the goal tokens
+                    eps.append(torch.full((int(m.sum()),), len(gps) - 1, dtype=torch.long))
                 lvs.append(view_major(c.post_logvar[:, 1:], V).cpu()[m])
             if state:
                 sts.append(view_major(particle_state(win["z_pos"][:, :-1], win["z_transp"][:, :-1]), V).cpu()[m])
