@@ -13,7 +13,7 @@ from lpwm.data.generators.common import check_options, episode_rngs, split_count
 
 
 def test_registry_names_and_lazy_imports():
-    assert generators.names() == ["balls", "balls-stochastic", "balls-action", "physics2d", "obj3d",
+    assert generators.names() == ["balls", "balls-stochastic", "balls-action", "physics2d", "obj3d", "sprites",
                                   "pusher", "ogbench-scene", "ogbench-cube", "phyre"]
     assert generators.module_name("ogbench-cube") == "lpwm.data.generators.ogbench_gen"
     with pytest.raises(ValueError, match="unknown generator"):

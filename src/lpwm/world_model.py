@@ -44,6 +44,20 @@ def _unfold(t: torch.Tensor, b: int) -> torch.Tensor:
     return t.reshape(b, t.shape[0] // b, *t.shape[1:])
 
 
+def particle_health(out: WorldOutput, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Whether the particles carry the scene (shown while training; lpwm.train.monitor):
+    rendered_on, the rendered particles per frame with z_t > 0.5 (of L); fg_area, the share of
+    the canvas their masks cover (mean of 1 - background mask); fg_gain, the share of the
+    background-only squared error that the particles remove (0: the background explains the
+    frames alone). x [B, F, C, H, W] is the target of `out.rec`."""
+    r = out.render
+    on = torch.gather(out.post.z_transp[..., 0], -1, out.post.render_idx) > 0.5
+    err_bg = (r.bg - x).square().sum()
+    err = (out.rec.float() - x).square().sum()
+    return {"rendered_on": on.float().sum(-1).mean(), "fg_area": 1 - r.bg_mask.float().mean(),
+            "fg_gain": 1 - err / err_bg.clamp_min(1e-8)}
+
+
 def sample_gauss(mu: torch.Tensor, logvar: torch.Tensor, deterministic: bool) -> torch.Tensor:
     return mu if deterministic else mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
 
@@ -139,6 +153,7 @@ class WorldModel(nn.Module):
             logs["beta_a"] = out.post.transp_a.mean()
             logs["beta_b"] = out.post.transp_b.mean()
             logs["mean_scale"] = torch.sigmoid(out.post.z_scale).mean()
+            logs.update(particle_health(out, x))
         return loss, {k: float(val) for k, val in logs.items()}
 
     @torch.no_grad()

@@ -16,7 +16,46 @@ import numpy as np
 import torch
 
 # Health signals the model may return in its logs; shown on the progress bar when present.
-HEALTH_KEYS = ("active_particles", "beta_a", "beta_b", "mean_scale")
+HEALTH_KEYS = ("psnr", "rendered_on", "fg_gain", "active_particles", "mean_scale")
+
+
+class HealthWatch:
+    """Warnings, with what to change, when the particles stop carrying the scene.
+
+    Reads the model's logs `rendered_on` (rendered particles with z_t > 0.5, per frame) and
+    `fg_gain` (share of the background-only error the particles remove) at each log step, from
+    step `grace` on. A warning is given when the state changes to "off" (rendered_on < 0.5) or
+    "swallowed" (particles on, fg_gain < 0.02), and a note when it recovers.
+    """
+
+    def __init__(self, grace: int = 200, n_render: int | None = None):
+        self.grace = grace
+        self.n_render = n_render
+        self.state: str | None = None
+
+    def check(self, step: int, values: dict[str, float]) -> list[str]:
+        on, gain = values.get("rendered_on"), values.get("fg_gain")
+        if step < self.grace or on is None or gain is None:
+            return []
+        state = "off" if on < 0.5 else "swallowed" if gain < 0.02 else "ok"
+        previous, self.state = self.state, state
+        if state == previous:
+            return []
+        of = f" of {self.n_render}" if self.n_render else ""
+        if state == "off":
+            return [f"warning (step {step}): the particles have switched off ({on:.2g}{of} "
+                    "rendered particles per frame have z_t > 0.5); the background explains the "
+                    "frames and the particles get no training signal. Start again with a longer "
+                    "train.transparency_warmup (e.g. 300) or a lower loss.beta_obj (e.g. 0.02)."]
+        if state == "swallowed":
+            return [f"warning (step {step}): the particles are on ({on:.2g}{of} per frame) but "
+                    f"remove only {max(gain, 0):.1%} of the background's error: the background "
+                    "swallows the objects. Give it a few hundred steps; if it stays so, lower "
+                    "model.particles.bg_feat_dim or raise train.transparency_warmup."]
+        if previous is not None:
+            return [f"step {step}: the particles carry the scene again ({on:.2g}{of} on, "
+                    f"{gain:.1%} of the background's error removed)"]
+        return []
 
 
 def _short(v: float) -> str:

@@ -43,7 +43,7 @@ from lpwm.config import ConfigError, LossConfig, LpwmConfig
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (CheckpointError, CheckpointManager, capture_rng,
                                    load_weights, restore_rng)
-from lpwm.train.monitor import RunMonitor, image_grid
+from lpwm.train.monitor import HealthWatch, RunMonitor, image_grid
 from lpwm.train.rundir import RunDirError, check_run_dir, write_run_dir
 from lpwm.train.stream import BatchStream
 
@@ -210,6 +210,8 @@ class Trainer:
             self.monitor.say(note)
             self.monitor.record("note", self.step, {"message": note})
         self._reset_window()
+        self._health = HealthWatch(grace=max(200, tc.transparency_warmup + 100),
+                                   n_render=getattr(self.cfg.model.particles, "n_render", None))
         self._last_log: dict[str, float] = {}
         self._sigterm = False
         self._sampling_ok = True
@@ -473,6 +475,9 @@ class Trainer:
         self.monitor.record("train", self.step, values)
         self.monitor.scalars(self.step, values)
         self.monitor.show(values)
+        for message in self._health.check(self.step, values):
+            self.monitor.say(message)
+            self.monitor.record("note", self.step, {"message": message})
         self._last_log = values
         self._t_log, self._step_log = now, self.step
         self._win_losses, self._win_logs = [], {}

@@ -16,6 +16,7 @@ caller override presets.
 | balls-action     | lpwm.data.generators.balls          | controlled=True    |
 | physics2d        | lpwm.data.generators.physics2d      |                    |
 | obj3d            | lpwm.data.generators.obj3d          |                    |
+| sprites          | lpwm.data.generators.sprites        |                    |
 | pusher           | lpwm.data.generators.pusher         |                    |
 | ogbench-scene    | lpwm.data.generators.ogbench_gen    | task="scene"       |
 | ogbench-cube     | lpwm.data.generators.ogbench_gen    | task="cube"        |
@@ -32,6 +33,7 @@ _REGISTRY: dict[str, tuple[str, dict]] = {
     "balls-action": ("lpwm.data.generators.balls", {"controlled": True}),
     "physics2d": ("lpwm.data.generators.physics2d", {}),
     "obj3d": ("lpwm.data.generators.obj3d", {}),
+    "sprites": ("lpwm.data.generators.sprites", {}),
     "pusher": ("lpwm.data.generators.pusher", {}),
     "ogbench-scene": ("lpwm.data.generators.ogbench_gen", {"task": "scene"}),
     "ogbench-cube": ("lpwm.data.generators.ogbench_gen", {"task": "cube"}),

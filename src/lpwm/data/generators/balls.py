@@ -35,7 +35,8 @@ from typing import Optional
 import numpy as np
 
 from lpwm.data.format import Episode, write_dataset
-from lpwm.data.generators.common import check_options, episode_rngs, split_counts, write_generated
+from lpwm.data.generators.common import (check_options, episode_rngs, split_counts, visible_masks,
+                                         write_generated)
 
 DEFAULTS = {
     "n_balls": 3,          # objects per episode (the same in every episode)
@@ -218,6 +219,17 @@ def render(pos: np.ndarray, radii: np.ndarray, colors: np.ndarray, shapes: list,
                 f += 0.5
                 box[...] = f
     return out
+
+
+def object_masks(states: np.ndarray, meta: dict, image_size: int) -> np.ndarray:
+    """bool [T, N, S, S]: the pixels where object n is visible (more than half covered, not
+    hidden by a later object), from an episode's ``states`` [T, N, 5] and ``meta`` (shapes)."""
+    pos = (states[..., :2] + 1.0) * (image_size / 2.0)
+    radii = states[0, :, 4] * (image_size / 2.0)
+    white = np.ones((1, 3), np.float32)
+    cover = np.stack([render(pos[:, i:i + 1], radii[i:i + 1], white, [shape], image_size)[..., 0] > 127
+                      for i, shape in enumerate(meta["shapes"])], 1)
+    return visible_masks(cover)
 
 
 def _shapes(o: dict, n: int, rng: np.random.Generator) -> list:

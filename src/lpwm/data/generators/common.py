@@ -98,3 +98,26 @@ def _from_text(text: str, default, where: str):
         return type(default)(text)
     except ValueError:
         raise ValueError(f"{where}: expected {type(default).__name__}") from None
+
+
+def visible_masks(cover: np.ndarray) -> np.ndarray:
+    """bool [T, N, H, W] coverage of objects drawn in index order (later in front) -> the pixels
+    where each object is visible (not covered by a later one)."""
+    visible = cover.copy()
+    for i in range(cover.shape[1] - 1):
+        visible[:, i] &= ~cover[:, i + 1:].any(1)
+    return visible
+
+
+def disc_masks(states: np.ndarray, image_size: int, y: int = 0, x: int = 1, radius: int = 4,
+               present: Optional[int] = None) -> np.ndarray:
+    """bool [T, N, S, S]: discs from states [T, N, ·] holding centres (y, x) in [-1, 1] and the
+    radius in the same units (the pixel centres within the radius); objects drawn in index order.
+    With `present`, rows whose present flag is 0 are empty."""
+    c = (np.arange(image_size) + 0.5) / image_size * 2 - 1
+    dy = c[None, None, :, None] - states[:, :, y, None, None]
+    dx = c[None, None, None, :] - states[:, :, x, None, None]
+    cover = dy ** 2 + dx ** 2 <= states[:, :, radius, None, None] ** 2
+    if present is not None:
+        cover &= states[:, :, present, None, None] > 0.5
+    return visible_masks(cover)

@@ -174,6 +174,43 @@ def make_episode(seed: int, frames: int, image_size: int, opts: dict):
     return Episode(frames=video, states=states, meta=meta)
 
 
+def object_masks(states: np.ndarray, meta: dict, image_size: int) -> np.ndarray:
+    """bool [T, V, N, S, S]: the pixels where each body (the launched ball first, absent slots
+    empty) is seen from each camera of ``meta["cameras"]``, from the poses in ``states``
+    [T, N, 13] (MuJoCo's segmentation rendering of the episode's scene, ``meta["scene"]``)."""
+    from lpwm.envs.render import make_renderer
+
+    mujoco = _require_mujoco()
+    scene = meta["scene"]
+    opts = {"timestep": 0.002}
+    model = mujoco.MjModel.from_xml_string(scene_xml(scene, image_size, opts))
+    data = mujoco.MjData(model)
+    bodies = [scene["ball"]] + scene["objects"]
+    geom_to_slot = np.full(model.ngeom, -1)
+    for k in range(len(bodies)):
+        geom_to_slot[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"g{k}")] = k
+    cams = meta.get("cameras") or [next(iter(CAMERAS))]
+    T, n_slots = states.shape[:2]
+    out = np.zeros((T, len(cams), n_slots, image_size, image_size), dtype=bool)
+    renderer = make_renderer(model, image_size, image_size)
+    renderer.enable_segmentation_rendering()
+    try:
+        for t in range(T):
+            for k in range(len(bodies)):
+                data.qpos[7 * k: 7 * k + 7] = states[t, k, :7]
+            mujoco.mj_forward(model, data)
+            for v, cam in enumerate(cams):
+                renderer.update_scene(data, camera=cam)
+                seg = renderer.render()
+                ids = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+                slot = np.where(ids >= 0, geom_to_slot[np.clip(ids, 0, None)], -1)
+                for k in range(len(bodies)):
+                    out[t, v, k] = slot == k
+    finally:
+        renderer.close()
+    return out
+
+
 def resolve_options(options: dict) -> dict:
     """The generator options with defaults filled in and checked."""
     opts = resolve(NAME, options, DEFAULTS)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from lpwm.data.generators._sim import check_sizes, int_range, public_options, resolve, run
+from lpwm.data.generators.common import disc_masks
 
 NAME = "physics2d"
 WORLD = 256.0
@@ -240,6 +241,12 @@ def make_episode(seed: int, frames: int, image_size: int, opts: dict):
     video, states = simulate(scene, frames, image_size, opts)
     meta = {"state_fields": STATE_FIELDS, "fps": float(opts["fps"]), **_scene_meta(scene)}
     return Episode(frames=video, states=states, meta=meta)
+
+
+def object_masks(states: np.ndarray, meta: dict, image_size: int) -> np.ndarray:
+    """bool [T, N, S, S]: the pixels of each dynamic ball (the action ball first; absent balls
+    empty), drawn in order, from ``states`` [T, N, 7]. The static bars are background."""
+    return disc_masks(states, image_size, y=0, x=1, radius=4, present=6)
 
 
 def resolve_options(options: dict) -> dict:
