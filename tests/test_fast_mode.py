@@ -14,18 +14,15 @@ Also the memory option (CNN activations recomputed in backward): bit-identical g
 import pytest
 import torch
 
-from lpwm.reference.fixtures import default_reference_dir
+from lpwm.reference.fixtures import reference_case_dir
 
 TOL_PARTICLES = 2e-2
 TOL_WORLD = 4e-2
 
 
 def _case(name):
-    path = default_reference_dir() / name
-    if not (path / "config.json").is_file():
-        pytest.skip(f"reference fixtures not found at {path}")
     from lpwm.reference.fixtures import load_case
-    return load_case(path)
+    return load_case(reference_case_dir(name))
 
 
 def _fast_forward(case):

@@ -1,17 +1,15 @@
 """Golden parity of the whole model against the reference implementation's recorded outputs
-(shared/reference/<case>): forward, every loss term, gradients and both rollouts."""
+(tests/golden/<case>): forward, every loss term, gradients and both rollouts."""
 import pytest
 
-from lpwm.reference.fixtures import default_reference_dir
+from lpwm.reference.fixtures import reference_case_dir
 
 CASES = ["dlp", "lpwm", "lpwm_action", "lpwm_language", "lpwm_goal", "lpwm_multiview"]
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_reference_case(case):
-    path = default_reference_dir() / case
-    if not (path / "config.json").is_file():
-        pytest.skip(f"reference fixtures not found at {path}")
+    path = reference_case_dir(case)
     from lpwm.reference.check import run_checks
     checks = run_checks(path)
     assert len(checks) > 50

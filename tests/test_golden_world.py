@@ -1,15 +1,12 @@
 """Golden tests of the context and dynamics modules against the reference fixtures
-(shared/reference/<case>/, README sections 3, 4.2, 4.4, 4.6), plus KV-cache and shape tests.
+(tests/golden/<case>/, described in tests/golden/README.md), plus KV-cache and shape tests.
 
-The reference directory is $LPWM_REFERENCE_DIR, else ../shared/reference next to the repo root;
-the golden tests skip when it is missing.
+The fixtures are the repository's tests/golden ($LPWM_REFERENCE_DIR overrides the folder).
 """
 from __future__ import annotations
 
 import functools
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,11 +17,10 @@ from lpwm.context import ContextModule
 from lpwm.dynamics import DynamicsModule
 from lpwm.nn.tokens import ParticleTokenProjection
 from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
+from lpwm.reference.fixtures import reference_case_dir
 from lpwm.reference.world_keys import (configs_from_model_kwargs, is_world_key,
                                        load_world_weights, map_world_key)
 
-REPO = Path(__file__).resolve().parents[1]
-REF_DIR = Path(os.environ.get("LPWM_REFERENCE_DIR", REPO / ".." / "shared" / "reference"))
 CASES = ["lpwm", "lpwm_action", "lpwm_goal", "lpwm_multiview", "lpwm_language"]
 ATTRS = ["z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg"]
 DYN_FIELDS = ["pos_mu", "pos_logvar", "scale_mu", "scale_logvar", "depth_mu", "depth_logvar",
@@ -43,9 +39,7 @@ class Case:
     """One fixture folder with the world modules built and loaded (eval mode)."""
 
     def __init__(self, name: str):
-        path = REF_DIR / name
-        if not (path / "config.json").is_file():
-            pytest.skip(f"reference fixtures not found at {path}")
+        path = reference_case_dir(name)
         torch.manual_seed(0)
         self.name = name
         self.config = json.loads((path / "config.json").read_text())

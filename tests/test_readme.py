@@ -6,9 +6,9 @@
 
 Each block runs as one `bash -euo pipefail` script (so a failing line fails the block) with a
 timeout of $LPWM_README_TIMEOUT seconds (default 120), in a fresh temporary folder that stands
-where the repository stands: the repository's siblings are linked beside it, so a path such as
-`../shared/reference/dlp` means what it means from the repository root, and $LPWM_REPO names the
-repository itself. The virtual environment's `bin` comes first on PATH (`lpwm`, `python`).
+for the repository root: the repository's top-level files and folders are linked into it, so a
+path such as `tests/golden/dlp` means what it means from the repository root, while what a block
+creates lands in the temporary folder. $LPWM_REPO names the repository itself. The virtual environment's `bin` comes first on PATH (`lpwm`, `python`).
 Without README.md, or without such blocks, the test is skipped.
 """
 from __future__ import annotations
@@ -61,16 +61,16 @@ def _blocks() -> list:
     return [pytest.param(b, id=f"README.md:{b[0]}") for b in found]
 
 
+NOT_LINKED = {".git", ".venv", "runs", "out", "data_local"}  # version control and run outputs
+
+
 def _workdir(tmp_path: Path) -> Path:
-    """tmp/work, with the repository's siblings linked into tmp (so that ../X resolves)."""
+    """tmp/work, with the repository's top-level entries linked into it (so that X resolves)."""
     work = tmp_path / "work"
     work.mkdir()
-    for sibling in REPO.parent.iterdir():
-        if sibling != REPO and not (tmp_path / sibling.name).exists():
-            try:
-                (tmp_path / sibling.name).symlink_to(sibling, target_is_directory=sibling.is_dir())
-            except OSError:
-                pass
+    for entry in REPO.iterdir():
+        if entry.name not in NOT_LINKED:
+            (work / entry.name).symlink_to(entry, target_is_directory=entry.is_dir())
     return work
 
 

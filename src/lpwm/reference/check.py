@@ -7,8 +7,9 @@ included; the frames *rendered* from a 10-step rollout 3e-4: they are drawn from
 match to about 2e-6, but placing a glimpse divides positions by the particle's scale, so a small
 generated particle turns a 2e-6 position difference into ~1e-4 in pixels (measured 0.2-1.8e-4
 depending on the thread count); scalar losses 1e-5 relative (they are float32 sums of up to
-1e4 terms, whose rounding alone exceeds 1e-4 absolute); gradients 1e-4 absolute or 1e-5
-relative to the tensor's norm, whichever is larger.
+1e4 terms, whose rounding alone exceeds 1e-4 absolute); gradients 1e-4 + 1e-4 * max|g_ref| per
+tensor, the fixtures' own suggestion (float32 sums in a thread-dependent order move a gradient
+entry of size ~4 by ~1e-4; docs/reference.md, "Tolerances").
 """
 from __future__ import annotations
 
@@ -150,7 +151,7 @@ def _grad_checks(model: WorldModel, loss: torch.Tensor, case: ReferenceCase) -> 
             if ours is None:
                 out.append(Check(f"grad/{ref_key}", float("inf"), 0.0))
                 continue
-            tol = max(TOL_ABS, 1e-5 * ref.norm().item())
+            tol = TOL_ABS + TOL_ABS * ref.abs().max().item()
             out.append(Check(f"grad/{ref_key}", (ours.double() - ref).abs().max().item(), tol))
     info = json.loads((case.path / "grads.json").read_text())
     total = sum(float(p.grad.double().pow(2).sum()) for p in model.parameters() if p.grad is not None) ** 0.5

@@ -9,7 +9,7 @@ def register(sub) -> None:
                        description="Load a reference case folder (config.json, state_dict.npz, inputs.npz, "
                                    "outputs.npz ...), run it through lpwm and print the largest difference "
                                    "per recorded output. Exit status 1 when any exceeds its tolerance.")
-    p.add_argument("case", help="case folder, e.g. ../shared/reference/lpwm")
+    p.add_argument("case", help="case folder, e.g. tests/golden/lpwm")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=_check)
     c = sub.add_parser("convert-reference", help="convert a reference checkpoint (.pth + hparams.json)",

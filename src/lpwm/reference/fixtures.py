@@ -1,4 +1,5 @@
-"""Loading the golden fixtures of the reference implementation (shared/reference/<case>/)."""
+"""Loading the golden fixtures of the reference implementation (tests/golden/<case>/; what each
+case holds and how it was recorded: tests/golden/README.md)."""
 from __future__ import annotations
 
 import json
@@ -10,12 +11,25 @@ import numpy as np
 import torch
 
 
+REFERENCE_DIR_ENV = "LPWM_REFERENCE_DIR"
+
+
 def default_reference_dir() -> Path:
-    """$LPWM_REFERENCE_DIR, else ../shared/reference next to the repository checkout."""
-    env = os.environ.get("LPWM_REFERENCE_DIR")
+    """$LPWM_REFERENCE_DIR, else the repository's own tests/golden (src/lpwm/reference/ -> repo)."""
+    env = os.environ.get(REFERENCE_DIR_ENV)
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[3].parent / "shared" / "reference"
+    return Path(__file__).resolve().parents[3] / "tests" / "golden"
+
+
+def reference_case_dir(name: str) -> Path:
+    """The folder of fixture case `name` under `default_reference_dir()`; a missing one raises
+    FileNotFoundError naming the folder and the override variable."""
+    path = default_reference_dir() / name
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: golden fixture folder not found (the repository ships it "
+                                f"under tests/golden/; ${REFERENCE_DIR_ENV} overrides the parent folder)")
+    return path
 
 
 @dataclass
