@@ -6,9 +6,10 @@ import torch
 
 from lpwm.config import ConfigError
 from lpwm.reference.convert import config_from_hparams, convert_key, load_reference_checkpoint
-from lpwm.reference.fixtures import default_reference_dir
+from lpwm.presets import PAPER_DIR
+from lpwm.reference.fixtures import reference_case_dir
 
-CONFIGS = default_reference_dir() / "configs"
+CONFIGS = PAPER_DIR  # the reference's configs/*.json, shipped as the paper presets
 
 
 def _configs():
@@ -51,9 +52,7 @@ def test_key_mapping():
 
 
 def test_pth_checkpoint_round_trip(tmp_path):
-    case = default_reference_dir() / "dlp"
-    if not (case / "config.json").is_file():
-        pytest.skip("reference fixtures not found")
+    case = reference_case_dir("dlp")
     from lpwm.reference.fixtures import load_state_dict_npz
     sd = load_state_dict_npz(case)
     torch.save(sd, tmp_path / "model.pth")

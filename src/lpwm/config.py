@@ -455,8 +455,8 @@ def register_preset(name: str, factory: typing.Callable[[], LpwmConfig]) -> None
 
 
 def get_preset(name: str) -> LpwmConfig:
-    """A fresh copy of a named preset (see `PRESETS`; the DVAE baseline registers its own;
-    the paper's per-dataset configs convert with `lpwm.reference.convert.config_from_hparams`)."""
+    """A fresh copy of a named preset (see `PRESETS`; the DVAE baseline registers its own, and
+    `lpwm.presets` the paper's per-dataset configs as `paper/<name>`)."""
     _load_paper_presets()
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
@@ -464,9 +464,9 @@ def get_preset(name: str) -> LpwmConfig:
 
 
 def _load_paper_presets() -> None:
-    """Import the modules that register more presets (the DVAE baseline's)."""
+    """Import the modules that register more presets (the DVAE baseline's, the paper's)."""
     import importlib
-    for mod in ("lpwm.baselines",):
+    for mod in ("lpwm.baselines", "lpwm.presets"):
         try:
             importlib.import_module(mod)
         except ImportError as e:

@@ -1,0 +1,64 @@
+"""The paper's per-dataset configurations as named presets: `paper/<name>`.
+
+`paper/*.json` are the reference implementation's `configs/*.json`, unchanged (its keys; see
+paper/README.md). Each preset is converted when it is asked for, by the same converter that
+reads the authors' checkpoints (`lpwm.reference.convert.config_from_hparams`), so the preset
+always means what the converter says that file means:
+
+    lpwm train --preset paper/obj3d128 --data data/obj3d --out runs/obj3d
+
+What the JSON files do not hold (the number of steps, the warmup steps, where goals come from)
+is set on the command line; docs/reproduce.md gives it per dataset.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from lpwm.config import ConfigError, LpwmConfig, register_preset
+
+PAPER_DIR = Path(__file__).resolve().parent / "paper"
+PREFIX = "paper/"
+
+
+def paper_config_files() -> list[Path]:
+    """The shipped reference configurations, sorted by name."""
+    return sorted(PAPER_DIR.glob("*.json"))
+
+
+def paper_preset_names() -> list[str]:
+    """`paper/<stem>` for every shipped configuration file."""
+    return [PREFIX + f.stem for f in paper_config_files()]
+
+
+def _stem(name: str) -> str:
+    return name[len(PREFIX):] if name.startswith(PREFIX) else name
+
+
+def paper_hparams(name: str) -> dict:
+    """The reference's own keys of preset `name` (`paper/<stem>` or `<stem>`)."""
+    path = PAPER_DIR / f"{_stem(name)}.json"
+    if not path.is_file():
+        raise ConfigError(f"unknown paper preset {name!r}; available: {', '.join(paper_preset_names())}")
+    try:
+        h = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(h, dict):
+        raise ConfigError(f"{path}: expected a JSON object of reference keys")
+    return h
+
+
+def paper_preset(name: str) -> LpwmConfig:
+    """Preset `name` converted now from its JSON file (errors name the preset and the file)."""
+    from lpwm.reference.convert import config_from_hparams  # the converter imports lpwm.config
+    stem = _stem(name)
+    return config_from_hparams(paper_hparams(stem), f"preset {PREFIX}{stem} ({PAPER_DIR / stem}.json)")
+
+
+def _factory(stem: str):
+    return lambda: paper_preset(stem)
+
+
+for _file in paper_config_files():
+    register_preset(PREFIX + _file.stem, _factory(_file.stem))
