@@ -1,4 +1,4 @@
-"""Speed and memory benchmarks of the world model (the performance issue's protocol).
+"""Speed and memory benchmarks of the world model (the project's benchmark protocol).
 
     .venv/bin/python benchmarks/bench.py NAME [--preset bench-small] [--mode fp32|fast]
                                               [--batch B] [--repeats N] [--device auto|cpu|cuda]
@@ -42,7 +42,7 @@ from pathlib import Path
 
 BENCHES = ("train-step", "rollout-policy", "rollout-gt", "rollout-scaling", "encode-decode")
 
-# The reference implementation on a 2-core CPU with 2 torch threads, bench-small (the issue).
+# The reference implementation on a 2-core CPU with 2 torch threads, bench-small (docs/performance.md).
 REFERENCE = {
     ("train-step", 4): dict(median_s=3.5, peak_rss_mb=4.4 * 1024),
     ("rollout-policy", 1): dict(median_s=0.74),

@@ -27,7 +27,7 @@ import torch
 
 
 def make_balls(out: Path, episodes: int, frames: int, size: int) -> None:
-    """The issue's data: `lpwm data make balls` into `out` (an error names the command)."""
+    """The benchmark data: `lpwm data make balls` into `out` (an error names the command)."""
     cmd = [sys.executable, "-m", "lpwm.cli", "data", "make", "balls", "--out", str(out),
            "--episodes", str(episodes), "--frames", str(frames), "--size", str(size)]
     proc = subprocess.run(cmd, capture_output=True, text=True)

@@ -68,7 +68,7 @@ class Case:
         """(particles of the F frames, conditioning kwargs) exactly as the reference fed them."""
         parts = [self.t("ctx_in/" + a) for a in ATTRS]
         kw = {"actions": self.inp("actions"), "lang": self.inp("lang_embed")}
-        if self.wcfg.goal_condition:  # the goal frame is the last one (README 4.4)
+        if self.wcfg.goal_condition:  # the goal frame is the last one (docs/reference.md §11)
             kw["goal_proj"] = self.ctx.project_goal(*[p[:, -1:] for p in parts])
             parts = [p[:, :-1] for p in parts]
         return parts, kw
@@ -123,7 +123,7 @@ def test_dynamics_golden(case):
 
 @torch.no_grad()
 def test_policy_rollout_steps(case):
-    """Each step of the policy rollout (README 4.6), teacher-forced from the stored history:
+    """Each step of the policy rollout (docs/reference.md §5), teacher-forced from the stored history:
     the latent action from the context window and the next frame's dynamics means."""
     r, horizon = case.rollout, case.wcfg.horizon
     z = [torch.from_numpy(r["policy/" + a]) for a in ATTRS]

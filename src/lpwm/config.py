@@ -25,7 +25,7 @@ class ConfigError(ValueError):
 
 @dataclass
 class ParticleConfig:
-    """DLPv3 particles (paper Sec. 3 and Appendix "Encoder"/"Decoder"; reference-spec 1.1-1.7).
+    """DLPv3 particles (paper Sec. 3 and Appendix "Encoder"/"Decoder"; docs/reference.md §2).
 
     Names follow the paper; the reference's keyword is given in brackets where it differs.
     """
@@ -89,7 +89,7 @@ class ParticleConfig:
 
 @dataclass
 class WorldConfig:
-    """LPWM context and dynamics modules (paper Sec. 4; reference-spec 1.8-1.9)."""
+    """LPWM context and dynamics modules (paper Sec. 4; docs/reference.md §3)."""
 
     horizon: int = 4  # T [timestep_horizon]; a training clip has T+1 frames. 1 = single-image DLP
     context_dim: int = 7  # d_c, per-particle latent action size
@@ -162,7 +162,7 @@ class ModelConfig:
 
 @dataclass
 class LossConfig:
-    """ELBO weights (paper Appendix "Loss"; reference-spec 2). Defaults follow the reference."""
+    """ELBO weights (paper Appendix "Loss"; docs/reference.md §4). Defaults follow the reference."""
 
     recon: str = "mse"  # "mse" or "vgg" (MSE + 0.1 * perceptual)
     beta_rec: float = 1.0
@@ -427,7 +427,7 @@ def _small_dlp() -> LpwmConfig:
 
 
 def _bench_small() -> LpwmConfig:
-    """The benchmark configuration of the performance issue (about 7.0M parameters)."""
+    """The project's benchmark configuration (benchmarks/, docs/performance.md; about 7.0M parameters)."""
     p = ParticleConfig(image_size=64, patch_size=8, n_particles=64, n_render=16, anchor_s=0.25,
                        feat_dim=4, bg_feat_dim=4, obj_res_from_fc=4, obj_ch_mult_prior=(1, 2),
                        obj_ch_mult=(1, 2, 2), obj_base_ch=32, obj_final_cnn_ch=32,

@@ -1,5 +1,5 @@
 """Context module: latent inverse dynamics and latent policy on one shared causal backbone
-(paper Sec. 4.2 "Latent actions" and Appendix "Context"; reference-spec 1.8, reference
+(paper Sec. 4.2 "Latent actions" and Appendix "Context"; docs/reference.md §3.1, reference
 `DLPContext`).
 
 One causal spatio-temporal pass over the particle tokens of F frames gives an output token h_t
@@ -24,7 +24,7 @@ Conditioning (paper Appendix "Action/Language/Goal image conditioning"):
   token axis of every frame and dropped after the transformer. With
   ``WorldConfig.language_padding_mask`` (default) padded tokens are removed from the spatial
   attention's keys, so they cannot change any other token (the temporal attention runs per
-  token); False reproduces the reference, which has no mask (reference-spec 6.16);
+  token); False reproduces the reference, which has no mask (docs/reference.md §9, item 16);
 - goal image: the goal frame's tokens -> Linear -> RMSNorm -> GELU, added per particle to the
   condition at every frame. With ``WorldConfig.policy_goal_layers`` > 0 (not in the reference)
   the prior head also reads the goal tokens, through `lpwm.nn.goal_attention`.

@@ -1,4 +1,4 @@
-"""Dynamics module: p(z^{t+1} | z^{<=t}, z_c^{<=t}) (paper Sec. 4.1; reference-spec 1.9,
+"""Dynamics module: p(z^{t+1} | z^{<=t}, z_c^{<=t}) (paper Sec. 4.1; docs/reference.md §3.2,
 reference `DLPDynamics` and `ParticleFeatureDecoderDyn`).
 
 Tokens per frame: M particle tokens (`ParticleTokenProjection`, "features" order) plus a shared

@@ -41,7 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "eval", help="video-prediction metrics of a checkpoint (PSNR, SSIM, LPIPS, FVD)",
         formatter_class=raw, description=wrap(
-            "The paper's protocol (reference-spec 4): latent-action-conditioned prediction of the "
+            "The paper's protocol (docs/reference.md §6): latent-action-conditioned prediction of the "
             "first COND+PRED frames of every episode of the split; PSNR, SSIM and LPIPS over the "
             "PRED predicted frames (mean ± std over all frames), beside the copy-last-frame "
             "baseline; with --fvd, the FVD of N sampled rollouts per clip (clips of >= 10 frames)."),

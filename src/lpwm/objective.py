@@ -1,7 +1,7 @@
-"""The static and dynamic ELBO of DLPv3 / LPWM (paper Appendix "Loss"; reference-spec 2).
+"""The static and dynamic ELBO of DLPv3 / LPWM (paper Appendix "Loss"; docs/reference.md §4).
 
 `elbo(out, x, cfg)` turns a `WorldOutput` and the target frames into (loss, logs). The terms and
-their scalings follow the reference exactly (its README section 5): masked Gaussian KLs with the
+their scalings follow the reference exactly (docs/reference.md §4): masked Gaussian KLs with the
 sampled transparency as mask, an unmasked closed-form Beta KL, the (Σ z_t)² regulariser on the
 static frames, the dynamics KL against the teacher-forced prior, the context KL between the
 inverse-dynamics posterior and the latent policy, and the loss scale 0.1 ('mse') / 0.01 ('vgg')

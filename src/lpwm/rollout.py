@@ -1,4 +1,4 @@
-"""Rollouts of the world model (paper Sec. 4 "generation"; reference-spec 3, fixtures README 4.6).
+"""Rollouts of the world model (paper Sec. 4 "generation"; docs/reference.md §5).
 
 `rollout(model, clip, cond, horizon, mode)` follows the reference's `sample_from_x`: the `cond`
 first frames are encoded with means; latent actions inside the conditioning window come from the
@@ -84,7 +84,7 @@ def rollout_lengths(T: int, clip: torch.Tensor, cond: int, horizon: int, mode: s
 @torch.no_grad()
 def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actions, lang, goal,
             use_cache: bool = True) -> Rollout:
-    """Reference `sample_from_x` semantics (reference-spec 3 and fixtures README 4.6), with each
+    """Reference `sample_from_x` semantics (docs/reference.md §5), with each
     ground-truth frame encoded once instead of once per step.
 
     clip [B, F, C, H, W] (views folded into B, view inner); actions [B, >=cond+horizon, A]

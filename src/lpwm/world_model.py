@@ -1,4 +1,4 @@
-"""LPWM: particles + latent actions + dynamics (paper Sec. 4; reference-spec 0, 1.8-1.9, 3).
+"""LPWM: particles + latent actions + dynamics (paper Sec. 4; docs/reference.md §1, 3, 5).
 
 One module owns each part once: `encoder` (DLPv3 posterior), `decoder`, `context` (latent
 inverse dynamics + latent policy) and `dynamics`. With `horizon == 1` it is single-image DLPv3.

@@ -1,5 +1,5 @@
 """DVAE: the paper's patch-based dynamics-VAE baseline (paper Sec. 5 "Baselines" and Appendix
-"Baseline Details: DVAE"; reference-spec 1.11: not in the reference code, re-created from the
+"Baseline Details: DVAE"; docs/reference.md §10: not in the reference code, re-created from the
 paper).
 
 "Particles" are a fixed grid of patch embeddings: a CNN encoder (VQGAN-style, `lpwm.nn.cnn`)

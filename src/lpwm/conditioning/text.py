@@ -1,5 +1,5 @@
 """Text encoders for language conditioning (paper Appendix "Language conditioning";
-reference-spec 1.8, docs/conditioning.md).
+docs/reference.md §3.1, docs/conditioning.md).
 
 The paper embeds each instruction's K tokens with T5-large and feeds the per-token embeddings
 [K, 1024] to the context module. No package ships T5 weights, so three sources are pluggable

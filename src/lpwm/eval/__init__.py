@@ -1,4 +1,4 @@
-"""Evaluation and generation from trained checkpoints (reference-spec section 4).
+"""Evaluation and generation from trained checkpoints (docs/reference.md §6).
 
 - `lpwm.eval.protocol`: the paper's video-prediction protocol (PSNR / SSIM / LPIPS on the
   predicted frames, FVD of sampled clips) and the copy-last-frame baseline; `lpwm eval`.

@@ -1,4 +1,4 @@
-"""The paper's video-prediction evaluation (reference-spec section 4), and the copy-last baseline.
+"""The paper's video-prediction evaluation (docs/reference.md §6), and the copy-last baseline.
 
     results = evaluate(model, "data/obj3d", EvalSettings(cond=6, pred=44, fvd=False))
     print(format_table(results)); save_results(results, "results.json")

@@ -1,4 +1,4 @@
-"""Fréchet Video Distance with the reference protocol (reference-spec section 4).
+"""Fréchet Video Distance with the reference protocol (docs/reference.md §6).
 
 The reference runs the StyleGAN-V FVD of `common_metrics_on_video_quality` (`method='styleganv'`,
 `only_final=True`): each video [T, 3, H, W] in [0, 1] has its short side resized to 224 (bilinear,

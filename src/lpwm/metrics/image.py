@@ -1,4 +1,4 @@
-"""Per-frame PSNR and SSIM, and the paper's mean ± std summary (reference-spec section 4).
+"""Per-frame PSNR and SSIM, and the paper's mean ± std summary (docs/reference.md §6).
 
 The reference evaluates with piqa 1.3.2 (`PSNR(reduction='none')`, `SSIM(reduction='none')`) on
 predicted frames clamped to [0, 1], concatenates the per-frame values of all frames of all test

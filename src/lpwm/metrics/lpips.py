@@ -160,7 +160,7 @@ class HEDFeatureDistance(nn.Module):
 
 
 class PerceptualLoss(nn.Module):
-    """The `recon='vgg'` perceptual term (reference-spec 2).
+    """The `recon='vgg'` perceptual term (docs/reference.md §4).
 
     forward(x, x_hat [B, 3, H, W] in [0, 1]) -> distance [B]; `recon_loss` gives the full reference
     reconstruction term SSE + weight * C * H * W * distance per image.

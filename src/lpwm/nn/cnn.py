@@ -1,4 +1,4 @@
-"""Convolutional encoder/decoder stacks of DLPv3 (reference-spec 1.1).
+"""Convolutional encoder/decoder stacks of DLPv3 (docs/reference.md §2.1).
 
 VQGAN-style stacks without attention, residual blocks or middle blocks: each block is
 conv3x3 -> GroupNorm(4) -> GELU. The encoder halves the resolution between levels with a

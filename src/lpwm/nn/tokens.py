@@ -1,5 +1,5 @@
 """Particle attribute projection: one token per particle (paper Sec. 3.2 "particle tokens";
-reference-spec 1.5, 1.8, 1.9).
+docs/reference.md §2.5, 3.1, 3.2).
 
 Each attribute of a particle goes through its own small MLP
 

@@ -1,5 +1,5 @@
 """Causal spatio-temporal AdaLN-Zero transformer of the context and dynamics modules
-(paper Sec. 4 and Appendix "Dynamics"; reference-spec 1.8, `ParticleSpatioTemporalTransformer`).
+(paper Sec. 4 and Appendix "Dynamics"; docs/reference.md §3.1, `ParticleSpatioTemporalTransformer`).
 
 Layout: tokens x [B, T, N, D] (T frames, N tokens per frame) and a per-token condition
 c [B, T, N, D]. Each `SpatioTemporalBlock` runs

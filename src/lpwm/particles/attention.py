@@ -1,4 +1,4 @@
-"""DLPv3 particle attention ("interaction encoder"; paper Appendix "Encoder", reference-spec 1.5).
+"""DLPv3 particle attention ("interaction encoder"; paper Appendix "Encoder", docs/reference.md §2.5).
 
 Per frame, the particle tokens, one background token and one image-context token attend to each
 other; heads on the outputs give the depth posterior, a residual and log-variance for the
@@ -6,7 +6,7 @@ appearance features, and the same for the background.
 
 Discovered from the reference fixtures (documented because the spec is silent on it): the
 encoder's token projection takes a 1-d "score" input equal to V(z)/15 - 1, where V(z) is the
-filtering score of reference-spec 1.3; its inputs are concatenated in the order
+filtering score of docs/reference.md §2.3; its inputs are concatenated in the order
 xy, scale, features, transparency, score (then origin when the particle grid is kept).
 """
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """DLPv3 decoder: glimpse decoder, background decoder, placement and compositing
-(paper Appendix "Decoder"; reference-spec 1.7).
+(paper Appendix "Decoder"; docs/reference.md §2.6).
 
 Compositing (the reference's, equal to the paper's): α_l <- z_t,l · α_l; importance
 w_l = α_l σ(-z_d,l) / (Σ_k α_k σ(-z_d,k) + 1e-5); fg = Σ_l w_l α_l rgb_l; bg_mask = 1 - Σ_l w_l α_l;

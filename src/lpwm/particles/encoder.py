@@ -1,5 +1,5 @@
 """DLPv3 encoder parts: keypoint proposals, attribute, appearance and background encoders
-(paper Appendix "Encoder"; reference-spec 1.2-1.5). The particle attention is in attention.py.
+(paper Appendix "Encoder"; docs/reference.md §2.2-2.5). The particle attention is in attention.py.
 
 Shapes: N images (frames folded into the batch), M proposals (one per patch), K particles
 given to a glimpse encoder, S glimpse side in pixels.

@@ -28,7 +28,7 @@ def logit(p: float) -> float:
 
 
 def beta_from_logit(y: torch.Tensor, log_min: float, log_max: float, mode: str = "reference"):
-    """Beta concentrations of the transparency (reference-spec 1.4, paper variant in sec. 6).
+    """Beta concentrations of the transparency (docs/reference.md §2.4, paper variant in §9).
 
     reference: one logit, g = σ(y), a = exp((1-g) ln r_min + g ln r_max), b = exp(g ln r_min +
     (1-g) ln r_max) (so a·b is constant). paper: two logits, a = r_max σ(y_a) + r_min (1-σ(y_a)),

@@ -19,7 +19,7 @@ from torch.utils.checkpoint import checkpoint
 
 
 def spatial_softmax(heatmap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Keypoint mean and (co)variance of a per-patch heatmap (reference-spec 1.2).
+    """Keypoint mean and (co)variance of a per-patch heatmap (docs/reference.md §2.2).
 
     heatmap: [..., h, w] raw scores. Returns kp [..., 2] = (E[y], E[x]) on linspace(-1, 1) and
     var [..., 3] = (Var y, Var x, Cov yx) with the variances clamped to >= 1e-6.

@@ -1,6 +1,6 @@
 """Goal-conditioned control with a pre-trained LPWM and the mapping network (paper Appendix
 "Policy Learning with Latent Particle World Models", "Inference and planning" and the inference
-loop of its pseudocode figure; reference-spec 1.11).
+loop of its pseudocode figure; docs/reference.md §10).
 
 Each plan, from the last observed frames and the goal image:
 

@@ -1,6 +1,6 @@
 """From latent actions to real actions: the mapping network of the paper's imitation learning
 (Sec. 5.2 "Imitation Learning with Pre-trained LPWM" and Appendix "Policy Learning with Latent
-Particle World Models"; reference-spec 1.11).
+Particle World Models"; docs/reference.md §10).
 
 A frozen, pre-trained LPWM encodes a video; its latent inverse-dynamics head gives one latent
 action per particle and transition, z_c^t [M+1, d_c] (M foreground particles, then the

@@ -1,7 +1,7 @@
 """The frozen LPWM's side of policy learning: encoding episodes into particle states, the latent
 inverse-dynamics actions of their transitions, and the (latent action, action) pairs the mapping
 network (`lpwm.policy.mapping`) and its diagnostics learn from (paper Appendix "Policy Learning
-with Latent Particle World Models"; reference-spec 1.11).
+with Latent Particle World Models"; docs/reference.md §10).
 
     states = encode_states(world, images_of(frames, "cpu"))      # {key: [B*V, F, ...]}
     z = inverse_latent_actions(world, states, goal_proj)         # [B*V, F-1, M+1, d_c]

@@ -2,7 +2,7 @@
 
 Loads the case's weights through the converter, runs the recorded forward (deterministic, eval
 mode), both losses, the gradient check and both rollouts, and compares every recorded output.
-Tolerances: tensors 1e-4 absolute (float32, as the fixtures' README asks), rollout latents
+Tolerances: tensors 1e-4 absolute (float32, docs/reference.md §11), rollout latents
 included; the frames *rendered* from a 10-step rollout 3e-4: they are drawn from latents that
 match to about 2e-6, but placing a glimpse divides positions by the particle's scale, so a small
 generated particle turns a 2e-6 position difference into ~1e-4 in pixels (measured 0.2-1.8e-4

@@ -133,7 +133,7 @@ def config_from_hparams(h: Mapping, source: str = "hparams") -> LpwmConfig:
                       beta_obj=float(h.get("beta_obj", 0.08)), kl_balance=float(h.get("kl_balance", 0.01)),
                       beta_dyn_rec=float(h.get("beta_dyn_rec", 1.0)),
                       n_static_frames=int(h.get("num_static_frames", 1)),
-                      # the reference's scripts never applied the done mask (spec 2): compatible mode
+                      # the reference never applied the done mask (docs/reference.md §4)
                       use_done_mask=False)
     train = TrainConfig(lr=float(h.get("lr", 8e-5)),
                         adam_betas=tuple(float(b) for b in h.get("adam_betas", (0.9, 0.999))),

@@ -4,9 +4,9 @@
     result = trainer.fit()
     result = Trainer.resume("runs/tiny", steps=4000).fit()
 
-Optimisation follows reference-spec 5.1: Adam with the config's lr, betas, eps and weight decay,
+Optimisation follows docs/reference.md §7: Adam with the config's lr, betas, eps and weight decay,
 no scheduler, no clipping. The first `train.warmup_steps` optimizer steps call the loss with
-`warmup=True` (reference-spec 2, "Warmup"). During the first `train.transparency_warmup` steps
+`warmup=True` (docs/reference.md §4, "Warmup"). During the first `train.transparency_warmup` steps
 the final layer of the encoder's transparency head gets no update (its gradient is dropped).
 One optimizer step averages the gradients of `train.grad_accum` micro-batches of
 `data.batch_size` windows on every process; under DDP the gradients are all-reduced once per
