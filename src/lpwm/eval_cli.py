@@ -58,7 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="evaluate only the first N usable episodes (default: all)")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
     p.add_argument("--lpips-trunk", metavar="FILE",
-                   help="torchvision VGG16 weights for LPIPS (default: $LPWM_LPIPS_TRUNK or the torch hub cache)")
+                   help="torchvision VGG16 weights for LPIPS (default: $LPWM_LPIPS_TRUNK or the torch hub "
+                        "cache, downloaded there when missing and online)")
     p.add_argument("--seed", type=int, default=0, help="seed of the FVD samples")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run_eval)

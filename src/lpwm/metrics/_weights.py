@@ -1,17 +1,23 @@
-"""Locating pretrained weight files on disk; nothing here downloads.
+"""Locating pretrained weight files on disk, and fetching one into torch hub's cache.
 
 Every network in `lpwm.metrics` is looked up in the same order: an explicit path argument, then an
 environment variable, then fixed candidate locations (a file shipped inside an installed package, the
 torch hub cache). When none exists, `WeightsNotFoundError` says which file to provide and where.
+A file that torchvision itself would download (the VGG16 trunk of LPIPS) is fetched with
+`download_to_hub_cache` when the machine is online, exactly as torchvision fetches it; set
+$LPWM_OFFLINE=1 to never try.
 """
 from __future__ import annotations
 
 import importlib.util
 import os
+import socket
+import sys
 from pathlib import Path
 from typing import Iterable, Optional, Union
 
 PathLike = Union[str, os.PathLike]
+OFFLINE_ENV = "LPWM_OFFLINE"
 
 
 class WeightsNotFoundError(FileNotFoundError):
@@ -38,13 +44,44 @@ def package_file(package: str, relpath: str) -> Optional[Path]:
 
 
 def torch_hub_checkpoint(filename: str) -> Path:
-    """Where torch hub keeps a downloaded checkpoint: $TORCH_HOME/hub/checkpoints/<filename>.
+    """Where torch hub keeps a downloaded checkpoint: `torch.hub.get_dir()`/checkpoints/<filename>,
+    i.e. $TORCH_HOME/hub/checkpoints (TORCH_HOME defaults to $XDG_CACHE_HOME/torch, ~/.cache/torch)."""
+    import torch.hub
+    return Path(torch.hub.get_dir()) / "checkpoints" / filename
 
-    TORCH_HOME defaults to $XDG_CACHE_HOME/torch, i.e. ~/.cache/torch.
+
+def downloads_allowed() -> bool:
+    """False when $LPWM_OFFLINE is set to anything but "", "0", "false" or "no"."""
+    return os.environ.get(OFFLINE_ENV, "").strip().lower() in ("", "0", "false", "no")
+
+
+def download_to_hub_cache(url: str, filename: str, timeout: float = 30.0) -> Path:
+    """Fetch `url` into torch hub's checkpoint folder as `filename` and return the path.
+
+    The same steps as torchvision's `load_state_dict_from_url`: `torch.hub.download_url_to_file`
+    into `torch_hub_checkpoint(filename)`, checking that the file's SHA-256 starts with the hex
+    digits after the last "-" of the name (torch hub's convention, e.g. vgg16-397923af.pth); the
+    file appears only once complete and checked. A progress bar on a terminal, one line before and
+    after otherwise. Network errors and a wrong hash raise (OSError, RuntimeError); `timeout` is
+    the socket timeout in seconds.
     """
-    cache = os.environ.get("XDG_CACHE_HOME", os.path.join(os.path.expanduser("~"), ".cache"))
-    torch_home = os.environ.get("TORCH_HOME", os.path.join(cache, "torch"))
-    return Path(torch_home) / "hub" / "checkpoints" / filename
+    import torch.hub
+    match = torch.hub.HASH_REGEX.search(filename)
+    if match is None or not match.group(1):
+        raise ValueError(f"{filename}: no SHA-256 prefix in the name (expected name-<hex>.ext)")
+    dst = torch_hub_checkpoint(filename)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    print(f"downloading {url} to {dst}", file=sys.stderr, flush=True)
+    previous = socket.getdefaulttimeout()
+    socket.setdefaulttimeout(timeout)
+    try:
+        torch.hub.download_url_to_file(url, str(dst), hash_prefix=match.group(1),
+                                       progress=sys.stderr.isatty())
+    finally:
+        socket.setdefaulttimeout(previous)
+    print(f"downloaded {dst.name} ({dst.stat().st_size / 2**20:.0f} MiB, SHA-256 prefix "
+          f"{match.group(1)} checked)", file=sys.stderr, flush=True)
+    return dst
 
 
 def resolve_file(

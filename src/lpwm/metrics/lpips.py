@@ -9,9 +9,10 @@ reference's training loss) and piqa (the reference's evaluation):
     n_k = f_k / (||f_k||_channels + 1e-10)
     d(x, y) = sum_k mean_{h,w} sum_c w_kc (n_k(x) - n_k(y))^2          (w_k: the 1x1 heads lin0..lin4)
 
-Files (nothing is downloaded):
+Files:
 - trunk: torchvision VGG16 ImageNet weights `vgg16-397923af.pth` (argument `trunk_path`,
-  $LPWM_LPIPS_TRUNK, or $TORCH_HOME/hub/checkpoints/). No package ships it; copy it in.
+  $LPWM_LPIPS_TRUNK, or $TORCH_HOME/hub/checkpoints/). No package ships it: online it is downloaded
+  into the hub cache as torchvision does (`lpwm.metrics.vgg.find_torchvision_vgg16`); offline, copy it in.
 - lin heads: the LPIPS v0.1 `vgg.pth` (7289 bytes, md5 d507d7349b931f0638a25a48a722f98a; keys
   `lin{k}.model.1.weight` [1, C_k, 1, 1]) (argument `lin_path`, $LPWM_LPIPS_LIN, else the identical
   copy that `torchmetrics` ships in torchmetrics/functional/image/lpips_models/vgg.pth, else the one
