@@ -45,12 +45,12 @@ from typing import Optional
 
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from lpwm.policy.loop import action_loss
 from lpwm.policy.mapping import load_lpwm_policy
 from lpwm.policy.pairs import (STATE_KEYS, encode_states, goal_images_of, images_of,
                                inverse_latent_actions, particle_state, policy_episodes)
+from lpwm.progress import progress_bar
 
 
 @torch.no_grad()
@@ -85,7 +85,8 @@ def transitions(model, data_dir, split: str, stride: int = 1, max_episodes: Opti
     keys = ("x", "z", "z_policy", "z_policy_swapped", "state", "actions", "sim_state")
     out: dict[str, list] = {k: [] for k in keys}
     swap = model.cfg.world.goal_condition and n_ep > 1
-    for e in tqdm(range(n_ep), desc=f"transitions ({split})", disable=not progress, dynamic_ncols=True):
+    for e in progress_bar(range(n_ep), desc=f"transitions ({split})", disable=not progress,
+                          dynamic_ncols=True):
         item = eps[e]
         real = int(item["valid"].sum())
         if real < 2:

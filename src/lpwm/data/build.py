@@ -12,9 +12,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
-from tqdm import tqdm
-
 from lpwm.data.format import DataError, DatasetWriter, Episode, building
+from lpwm.progress import progress_bar
 
 Plan = dict  # {split: [(name: str, source: str, make: Callable[[], Optional[Episode]]), ...]}
 
@@ -52,7 +51,8 @@ def build_dataset(out_dir, plan: Plan, overwrite: bool = False, meta: Optional[d
     rep = report or BuildReport(str(out_dir))
     total = sum(len(v) for v in plan.values())
     t0 = time.perf_counter()
-    with building(out_dir, overwrite), tqdm(total=total, desc=desc, unit="ep", disable=not progress) as bar:
+    with building(out_dir, overwrite), \
+            progress_bar(total=total, desc=desc, unit="ep", disable=not progress) as bar:
         for split, items in plan.items():
             episodes = _made(items, rep, skip_bad, bar)
             first = next(episodes, None)

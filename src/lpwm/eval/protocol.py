@@ -310,7 +310,7 @@ def evaluate(model, data_root, settings: EvalSettings, *, feature_fn: Optional[C
     lpips_metric: an LPIPS module; default `load_lpips_metric(settings.lpips_trunk)` when
     `settings.lpips`. Returns the results dict that `save_results` writes (see docs/evaluation.md).
     """
-    from tqdm import tqdm
+    from lpwm.progress import progress_bar
 
     t0 = time.monotonic()
     mcfg = model.cfg
@@ -341,7 +341,7 @@ def evaluate(model, data_root, settings: EvalSettings, *, feature_fn: Optional[C
     log(f"evaluating {n_clips} clip(s) of {cond} + {pred} frames from {data_root} ({settings.split})")
     model_scores, base_scores = _Scores(), _Scores()
     n_videos = 0
-    bar = tqdm(total=n_clips, desc="predict", unit="clip", disable=not progress)
+    bar = progress_bar(total=n_clips, desc="predict", unit="clip", disable=not progress)
     for batch, names in batches:
         inp = model_inputs(model, batch, device)
         gt = inp.x[:, cond:cond + pred]
@@ -380,7 +380,7 @@ def evaluate(model, data_root, settings: EvalSettings, *, feature_fn: Optional[C
 def fvd_of_samples(model, data_root, settings: EvalSettings, feature_fn: Callable,
                    device: torch.device, progress: bool = False) -> dict:
     """FVD between the test clips (repeated `samples` times) and sampled rollouts of them."""
-    from tqdm import tqdm
+    from lpwm.progress import progress_bar
 
     from lpwm.metrics.fvd import frechet_distance, video_features
 
@@ -389,7 +389,7 @@ def fvd_of_samples(model, data_root, settings: EvalSettings, feature_fn: Callabl
                                        settings.max_episodes)
     real, fake = [], []
     torch.manual_seed(settings.seed)
-    bar = tqdm(total=n_clips, desc="fvd", unit="clip", disable=not progress)
+    bar = progress_bar(total=n_clips, desc="fvd", unit="clip", disable=not progress)
     for batch, names in batches:
         inp = model_inputs(model, batch, device)
         gen = sample_policy(model, inp, cond, pred, k, settings.batch_size)

@@ -36,12 +36,12 @@ from typing import Optional
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from lpwm.policy.controller import LATENTS, rollout_actions
 from lpwm.policy.loop import action_errors, action_loss
 from lpwm.policy.pairs import (check_world_model, encode_states, goal_images_of, images_of,
                                policy_episodes)
+from lpwm.progress import progress_bar
 
 SOURCES = ("real", "imagined, true latent actions", "imagined, latent policy samples",
            "imagined, latent policy samples (oracle best)", "imagined, latent policy means")
@@ -112,7 +112,8 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
     gen_devices = [dev.index or 0] if dev.type == "cuda" else []
     with torch.random.fork_rng(devices=gen_devices):
         torch.manual_seed(seed)
-        for e in tqdm(range(n_ep), desc=f"diagnose ({split})", disable=not progress, dynamic_ncols=True):
+        for e in progress_bar(range(n_ep), desc=f"diagnose ({split})", disable=not progress,
+                              dynamic_ncols=True):
             item = data[e]
             real = int(item["valid"].sum())
             acts = torch.from_numpy(item["actions"]).float().to(dev)

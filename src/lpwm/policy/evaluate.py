@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
-from tqdm import tqdm
+
+from lpwm.progress import progress_bar
 
 PUSHER_NAMES = ("lpwm/Pusher-v0", "Pusher-v0", "pusher")
 
@@ -188,7 +189,7 @@ def evaluate(policy, env_name: str, episodes: int, seeds: Sequence[int] = (0,),
     try:
         task_list = env_tasks(env_name, env, tasks)
         total = len(seeds) * len(task_list) * episodes
-        bar = tqdm(total=total, desc=f"eval {env_name}", disable=not progress, dynamic_ncols=True)
+        bar = progress_bar(total=total, desc=f"eval {env_name}", disable=not progress, dynamic_ncols=True)
         for s in seeds:
             for ti, task in enumerate(task_list):
                 for e in range(episodes):

@@ -8,7 +8,8 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import torch
-from tqdm import tqdm
+
+from lpwm.progress import progress_bar
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -75,7 +76,7 @@ def fit(step_fn: Callable[[int], float], steps: int, *, save_fn: Callable[[int, 
     window: list[float] = []
     history: list[dict] = []
     val = None
-    bar = tqdm(range(1, steps + 1), desc=desc, disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(range(1, steps + 1), desc=desc, disable=not progress, dynamic_ncols=True)
     for step in bar:
         loss = float(step_fn(step))
         if not math.isfinite(loss):

@@ -13,9 +13,9 @@ from typing import Optional
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from lpwm.nn.goal_attention import STATE_DIM, particle_state  # noqa: F401 (re-exported)
+from lpwm.progress import progress_bar
 
 STATE_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")  # ContextModule order
 
@@ -164,8 +164,8 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
         raise ValueError(f"about {est_gb:.1f} GB of latent actions for split {split!r} (more than "
                          f"{max_gb} GB); raise --window-stride")
     zs, zps, parts, sts, acts, hs, lvs, gps, eps = [], [], [], [], [], [], [], [], []
-    for e in tqdm(range(len(episodes)), desc=f"latent actions ({split})", disable=not progress,
-                  dynamic_ncols=True):
+    for e in progress_bar(range(len(episodes)), desc=f"latent actions ({split})", disable=not progress,
+                          dynamic_ncols=True):
         item = episodes[e]
         L = len(item["frames"])
         real = int(item["valid"].sum())

@@ -24,7 +24,8 @@ def _short(v: float) -> str:
 
 
 class RunMonitor:
-    """Appends records to RUN/metrics.jsonl, mirrors scalars to TensorBoard and drives tqdm."""
+    """Appends records to RUN/metrics.jsonl, mirrors scalars to TensorBoard and drives the
+    progress bar (`lpwm.progress`: plain lines when stderr is not a terminal)."""
 
     def __init__(self, run_dir: Path, enabled: bool, start_step: int, total_steps: int,
                  progress: bool = True, tensorboard: bool = True):
@@ -47,9 +48,9 @@ class RunMonitor:
             except ImportError as e:
                 self.tb_error = f"TensorBoard events disabled ({e})"
         if progress:
-            from tqdm import tqdm
-            self._bar = tqdm(total=total_steps, initial=start_step, desc="train", unit="step",
-                             dynamic_ncols=True, file=sys.stderr)
+            from lpwm.progress import progress_bar
+            self._bar = progress_bar(total=total_steps, initial=start_step, desc="train", unit="step",
+                                     dynamic_ncols=True, file=sys.stderr)
 
     def say(self, message: str) -> None:
         """A line for the person watching (stderr, without breaking the progress bar)."""

@@ -476,7 +476,7 @@ def generate(out_dir, episodes, frames, image_size=64, seed=0, split_fracs=(0.8,
     python, hello = resolve_venv(opts)
     setup_s = time.perf_counter() - t_setup
 
-    from tqdm import tqdm
+    from lpwm.progress import progress_bar
 
     ep_len = int(frames)
     t0 = time.perf_counter()
@@ -486,7 +486,7 @@ def generate(out_dir, episodes, frames, image_size=64, seed=0, split_fracs=(0.8,
                 "n_tasks": opts["n_tasks"], "seed": int(seed), "stride": opts["stride"],
                 "image_size": int(image_size), "max_attempts": opts["max_attempts"], "states": opts["states"],
                 "cache_dir": str(python.parent.parent / "lpwm-cache")}
-        with tqdm(total=sum(counts.values()), desc=NAME, unit="ep") as bar:
+        with progress_bar(total=sum(counts.values()), desc=NAME, unit="ep") as bar:
             worker = WorkerRun(python, spec, Path(tmp), bar)
             simulated = [0]
             last = sum(counts.values()) - 1
