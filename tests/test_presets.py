@@ -70,3 +70,42 @@ def test_presets_are_converted_when_asked_for(monkeypatch):
 def test_unknown_paper_preset_is_named():
     with pytest.raises(ConfigError, match="paper/obj3d.*available: .*paper/obj3d128"):
         get_preset("paper/obj3d")
+
+
+def _doc_commands(text: str) -> list[list[str]]:
+    """The shell commands of docs/reproduce.md's bash blocks, continuation lines joined, comments
+    dropped (including commented-out alternatives)."""
+    import re
+    import shlex
+    blocks = re.findall(r"```bash\n(.*?)```", text, flags=re.S)
+    joined = "\n".join(b.replace("\\\n", " ") for b in blocks)
+    return [shlex.split(line, comments=True) for line in joined.splitlines()
+            if line.strip() and not line.strip().startswith("#")]
+
+
+def _option(args: list[str], name: str):
+    return args[args.index(name) + 1] if name in args else None
+
+
+def test_reproduce_doc_commands_use_valid_presets_and_settings(tmp_path):
+    """Every preset, --set and reader named in docs/reproduce.md exists, and every evaluation
+    conditions on at most T+1 frames of the run it evaluates."""
+    from pathlib import Path
+
+    from lpwm.data import readers
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "reproduce.md").read_text()
+    horizons, trained, evaluated, converted = {}, 0, 0, 0
+    for cmd in _doc_commands(doc):
+        if "train" in cmd and "--preset" in cmd:
+            sets = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--set"]
+            sets = [s for s in sets if not s.endswith("=W")]  # placeholders for the reader's own count
+            cfg = build_config(_option(cmd, "--preset"), None, tmp_path, 10, sets)
+            horizons[_option(cmd, "--out")] = cfg.model.world.horizon
+            trained += 1
+        elif cmd[:2] == ["lpwm", "eval"]:
+            assert int(_option(cmd, "--cond")) <= horizons[cmd[2]] + 1, cmd
+            evaluated += 1
+        elif cmd[:3] == ["lpwm", "data", "convert"]:
+            assert cmd[3] in readers.names(), cmd
+            converted += 1
+    assert (trained, evaluated, converted) == (13, 10, 10)  # all of them were read

@@ -37,7 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train an LPWM/DLP model, writing a run folder with config.json, "
                     "metrics.jsonl, TensorBoard events, samples and checkpoints.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", help="named configuration (e.g. tiny, tiny-dlp, bench-small)")
+    p.add_argument("--preset", help="named configuration (e.g. tiny, tiny-dlp, bench-small, or the paper's "
+                                    "paper/obj3d128, paper/bair, ...: docs/reproduce.md)")
     p.add_argument("--config", type=Path, metavar="FILE",
                    help="JSON config; with --preset, its keys replace the preset's")
     p.add_argument("--data", type=Path, metavar="DIR", help="dataset folder (sets data.path)")
