@@ -41,7 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "eval", help="video-prediction metrics of a checkpoint (PSNR, SSIM, LPIPS, FVD)",
         formatter_class=raw, description=wrap(
-            "The paper's protocol (reference-spec 4): latent-action-conditioned prediction of the "
+            "The paper's protocol (docs/reference.md §6): latent-action-conditioned prediction of the "
             "first COND+PRED frames of every episode of the split; PSNR, SSIM and LPIPS over the "
             "PRED predicted frames (mean ± std over all frames), beside the copy-last-frame "
             "baseline; with --fvd, the FVD of N sampled rollouts per clip (clips of >= 10 frames)."),
@@ -58,7 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="evaluate only the first N usable episodes (default: all)")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
     p.add_argument("--lpips-trunk", metavar="FILE",
-                   help="torchvision VGG16 weights for LPIPS (default: $LPWM_LPIPS_TRUNK or the torch hub cache)")
+                   help="torchvision VGG16 weights for LPIPS (default: $LPWM_LPIPS_TRUNK or the torch hub "
+                        "cache, downloaded there when missing and online)")
     p.add_argument("--seed", type=int, default=0, help="seed of the FVD samples")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run_eval)
