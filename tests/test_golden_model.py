@@ -4,7 +4,8 @@ import pytest
 
 from lpwm.reference.fixtures import reference_case_dir
 
-CASES = ["dlp", "lpwm", "lpwm_action", "lpwm_language", "lpwm_goal", "lpwm_multiview"]
+CASES = ["dlp", "lpwm", "lpwm_action", "lpwm_language", "lpwm_goal", "lpwm_multiview",
+         "lpwm_normrgb", "lpwm_resblock", "lpwm_fc_proj"]
 
 
 @pytest.mark.parametrize("case", CASES)

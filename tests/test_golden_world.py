@@ -21,7 +21,8 @@ from lpwm.reference.fixtures import reference_case_dir
 from lpwm.reference.world_keys import (configs_from_model_kwargs, is_world_key,
                                        load_world_weights, map_world_key)
 
-CASES = ["lpwm", "lpwm_action", "lpwm_goal", "lpwm_multiview", "lpwm_language"]
+CASES = ["lpwm", "lpwm_action", "lpwm_goal", "lpwm_multiview", "lpwm_language", "lpwm_normrgb",
+         "lpwm_resblock", "lpwm_fc_proj"]
 ATTRS = ["z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg"]
 DYN_FIELDS = ["pos_mu", "pos_logvar", "scale_mu", "scale_logvar", "depth_mu", "depth_logvar",
               "transp_a", "transp_b", "feat_mu", "feat_logvar", "bg_mu", "bg_logvar"]

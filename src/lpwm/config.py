@@ -51,7 +51,20 @@ class ParticleConfig:
     enc_layers: int = 1  # [pint_enc_layers]
     enc_heads: int = 1  # [pint_enc_heads]
     pad_mode: str = "zeros"
+    # True: the model maps its input frames from [0, 1] to [-1, 1] and renders in [-1, 1] (tanh
+    # glimpse and background colours); losses compare in [-1, 1], rollout frames come back in
+    # [0, 1] (clamped)
     normalize_rgb: bool = False
+    # CNN blocks (reference-spec 1.1; the paper's configs: plain blocks, one per level, no middle)
+    use_resblock: bool = False  # pre-activation residual blocks instead of conv-GN-GELU
+    num_res_blocks: int = 1  # blocks per encoder level (the decoders have one more)
+    cnn_mid_blocks: bool = False  # two more blocks at the CNNs' lowest resolution
+    # latent <-> feature-map projections of the glimpse and background encoders and decoders
+    # (reference-spec 1.1 "fc vs fcn"): "mlp" always uses the two-layer MLP; "reference" uses a
+    # 1x1 conv (encoders) or a plain reshape (decoders) when the latent size is a multiple of the
+    # feature map's cells, else the MLP. (The image-context token of the particle attention
+    # always follows the reference's rule.)
+    latent_projection: str = "mlp"
     scale_std: float = 0.3
     offset_std: float = 0.2
     obj_on_alpha: float = 0.01
@@ -80,6 +93,19 @@ class ParticleConfig:
             raise ConfigError(f"{prefix}.anchor_s={self.anchor_s} must be in (0, 1]")
         _choice(self, prefix, "pad_mode", ["zeros", "replicate", "reflect", "circular"])
         _choice(self, prefix, "transparency_param", ["reference", "paper"])
+        _choice(self, prefix, "latent_projection", ["mlp", "reference"])
+        if self.num_res_blocks < 1:
+            raise ConfigError(f"{prefix}.num_res_blocks={self.num_res_blocks} must be >= 1")
+
+    def cnn_blocks(self) -> dict:
+        """Keyword arguments of `lpwm.nn.cnn.CNNEncoder` / `CNNDecoder` for the block options."""
+        return dict(num_res_blocks=self.num_res_blocks, residual=self.use_resblock,
+                    mid_blocks=self.cnn_mid_blocks)
+
+    def map_projection(self, latent_dim: int, cells: int) -> bool:
+        """Whether a glimpse/background latent of size latent_dim meets a feature map of `cells`
+        cells through a 1x1 conv or a reshape (True) instead of the MLP (`latent_projection`)."""
+        return self.latent_projection == "reference" and latent_dim % cells == 0
 
     @property
     def glimpse_size(self) -> int:

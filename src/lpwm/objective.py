@@ -15,6 +15,7 @@ from typing import Callable, Optional
 import torch
 
 from lpwm.config import LossConfig, ParticleConfig
+from lpwm.particles.decoder import to_model_pixels
 
 
 def kl_gauss(mu_q, logvar_q, mu_p, logvar_p) -> torch.Tensor:
@@ -50,16 +51,22 @@ def _frame_weights(valid: Optional[torch.Tensor], n_frames: int, batch: int, dev
 
 
 def reconstruction_error(x: torch.Tensor, rec: torch.Tensor, cfg: LossConfig,
-                         perceptual: Optional[Callable] = None) -> torch.Tensor:
+                         perceptual: Optional[Callable] = None,
+                         signed: bool = False) -> torch.Tensor:
     """Per-frame reconstruction error [B, F] of x, rec [B, F, C, H, W]: the summed squared
-    error, plus 0.1 * C*H*W * the perceptual distance with ``cfg.recon == 'vgg'``."""
+    error, plus 0.1 * C*H*W * the perceptual distance with ``cfg.recon == 'vgg'``.
+
+    signed: x and rec are in [-1, 1] (``normalize_rgb``); the squared error is taken there, as
+    the reference does, and the perceptual distance (which reads [0, 1]) gets (t + 1) / 2.
+    """
     b, f = x.shape[:2]
     sse = ((x - rec) ** 2).reshape(b, f, -1).sum(-1)
     if cfg.recon == "vgg":
         if perceptual is None:
             raise ValueError("loss.recon='vgg' needs a perceptual distance (loss.vgg_weights)")
         c, h, w = x.shape[-3:]
-        sse = sse + 0.1 * c * h * w * perceptual(x.flatten(0, 1), rec.flatten(0, 1)).reshape(b, f)
+        px, pr = ((x + 1) / 2, (rec + 1) / 2) if signed else (x, rec)
+        sse = sse + 0.1 * c * h * w * perceptual(px.flatten(0, 1), pr.flatten(0, 1)).reshape(b, f)
     return sse
 
 
@@ -70,12 +77,14 @@ def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bo
     """The training objective.
 
     out: `lpwm.world_model.WorldOutput` for B clips of F frames (F = 1 for single-image DLP).
-    x: target frames [B, F, C, H, W] in [0, 1]. valid: optional [B, F] mask of real frames
+    x: target frames [B, F, C, H, W] in [0, 1] (compared in [-1, 1], as 2x - 1, with
+    ``pcfg.normalize_rgb``, where the decoder renders). valid: optional [B, F] mask of real frames
     (episode padding is False), used when cfg.use_done_mask and not warmup.
     perceptual: (x [N,C,H,W], rec) -> per-image distance [N], for cfg.recon == 'vgg'.
     Returns (loss, logs); logs are detached scalars named as the reference's loss dict.
     """
     enc, rec = out.post, out.rec  # particle fields [B, F, K, ·]
+    x = to_model_pixels(x, pcfg.normalize_rgb)
     b, f = x.shape[:2]
     dynamic = out.dyn is not None
     n_s = cfg.n_static_frames if not warmup else max(f - 2, 1)
@@ -92,7 +101,7 @@ def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bo
         return (per_frame(t[:, :n_s]) * fw[:, :n_s]).sum(1).mean() if use_mask else per_frame(t[:, :n_s]).sum(1).mean()
 
     # reconstruction
-    sse = reconstruction_error(x, rec, cfg, perceptual)  # [B, F]
+    sse = reconstruction_error(x, rec, cfg, perceptual, signed=pcfg.normalize_rgb)  # [B, F]
     frame_w = torch.ones_like(sse)
     frame_w[:, n_s:] = cfg.beta_dyn_rec
     loss_rec = ((sse * frame_w * fw).sum(1) if use_mask else (sse * frame_w).sum(1)).mean()

@@ -39,8 +39,8 @@ _GT_FRAMES_PER_CALL = 512
 
 @dataclass
 class Rollout:
-    """A generated clip: `frames` [B, c+h, C, H, W] (the c conditioning frames reconstructed,
-    then h generated), particle states [B, c+h, M, ·], bg [B, c+h, d_bg], latent actions
+    """A generated clip: `frames` [B, c+h, C, H, W] in [0, 1] (the c conditioning frames
+    reconstructed, then h generated), particle states [B, c+h, M, ·], bg [B, c+h, d_bg], latent actions
     `z_context` [B, c+h-1, M+1, d_c] (index j: transition j -> j+1) and the particles rendered
     in generated frames `render_idx_generated` [B, h, L]."""
 
@@ -99,11 +99,11 @@ def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actio
     run = _generate_cached if use_cache else _generate_plain
     hist, z_ctx = run(model, gt, cond, n_total, mode, deterministic, actions, lang, goal_proj)
     cond_rend = model.decode_selected(*(hist[k][:, :cond] for k in _DEC_KEYS), gt.render_idx[:, :cond])
-    frames = [cond_rend.rec]
+    frames = [model.to_rgb(cond_rend.rec)]
     idx = WorldModel.generated_render_idx(hist["z_transp"][:, cond:], model.cfg.particles.n_render)
     if horizon > 0:
         gen = model.decode_selected(*(hist[k][:, cond:] for k in _DEC_KEYS), idx)
-        frames.append(gen.rec)
+        frames.append(model.to_rgb(gen.rec))
     return Rollout(frames=torch.cat(frames, 1), z_context=z_ctx, render_idx_generated=idx,
                    cond_render_idx=gt.render_idx[:, :cond], goal_proj=goal_proj, **hist)
 

@@ -5,6 +5,11 @@ inverse dynamics + latent policy) and `dynamics`. With `horizon == 1` it is sing
 
     model = build_model(cfg.model)
     out = model(x)                       # x [B, F, C, H, W] in [0, 1]
+
+Frames enter in [0, 1]. With ``model.particles.normalize_rgb`` the model works in [-1, 1]:
+`encode` maps its input there, and the decoder's outputs (`WorldOutput.rec`, `render`) stay
+there (the objective compares them with 2x - 1); rollout frames come back in [0, 1]
+(`WorldModel.to_rgb`).
     loss, logs = model.compute_loss(batch, cfg.loss)
     roll = model.rollout(clip, cond=2, horizon=10, mode="policy")
 """
@@ -20,14 +25,15 @@ from lpwm.config import LossConfig, ModelConfig
 from lpwm.context import ContextModule, ContextOut
 from lpwm.dynamics import DynamicsModule, DynamicsOut
 from lpwm.objective import chamfer, elbo
-from lpwm.particles.decoder import ParticleDecoder, Rendering
+from lpwm.particles.decoder import ParticleDecoder, Rendering, to_model_pixels, to_rgb
 from lpwm.particles.model import ParticleEncoder, ParticleEncoding, gather_particles
 
 
 @dataclass
 class WorldOutput:
     """Everything the objective and the diagnostics read. Particle fields of `post` are
-    [B, F, K, ·]; `rec` [B, F, C, H, W]; `render` fields [B, F, L, ...]; `ctx` fields
+    [B, F, K, ·]; `rec` [B, F, C, H, W] and `render` fields [B, F, L, ...] in the model's pixel
+    range ([-1, 1] with ``normalize_rgb``, else [0, 1]); `ctx` fields
     [B, F, M+1, d_c]; `dyn` fields [B, T, M, ·] (index j = prior of frame j+1)."""
 
     post: ParticleEncoding
@@ -77,13 +83,20 @@ class WorldModel(nn.Module):
 
     # ------------------------------------------------------------------ encode / decode
     def encode(self, x: torch.Tensor, deterministic: bool = False) -> ParticleEncoding:
-        """x [B, F, C, H, W] -> ParticleEncoding with [B, F, K, ·] fields."""
+        """x [B, F, C, H, W] in [0, 1] -> ParticleEncoding with [B, F, K, ·] fields (the glimpse
+        fields in the model's pixel range)."""
         b = x.shape[0]
+        x = to_model_pixels(x, self.cfg.particles.normalize_rgb)
         enc = self.encoder(x.flatten(0, 1), deterministic, n_frames=x.shape[1])
         return enc.map(lambda t: _unfold(t, b))
 
+    def to_rgb(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Decoded pixels (model range) -> [0, 1] (clamped from [-1, 1] with ``normalize_rgb``)."""
+        return to_rgb(pixels, self.cfg.particles.normalize_rgb)
+
     def decode(self, pos, scale, feat, transp, depth, bg) -> Rendering:
-        """Render [B, F, L, ·] particles and bg [B, F, d_bg] -> Rendering with [B, F, ...]."""
+        """Render [B, F, L, ·] particles and bg [B, F, d_bg] -> Rendering with [B, F, ...] in the
+        model's pixel range (`to_rgb` maps it to [0, 1])."""
         b = pos.shape[0]
         r = self.decoder(pos.flatten(0, 1), scale.flatten(0, 1), feat.flatten(0, 1),
                          transp.flatten(0, 1), depth.flatten(0, 1), bg.flatten(0, 1))
@@ -186,9 +199,10 @@ class WorldModel(nn.Module):
             and not self.cfg.world.language_dim else None
         cols = [x[:, 0]]
         if out is not None:
-            cols.append(out.rec[:, 0])
+            rec = self.to_rgb(out.rec)
+            cols.append(rec[:, 0])
             if self.dynamic and x.shape[1] > 1:
-                cols += [x[:, -1], out.rec[:, -1]]
+                cols += [x[:, -1], rec[:, -1]]
                 roll = self.rollout(x, cond=1, horizon=x.shape[1] - 1, mode="latent_action")
                 cols.append(roll.frames[:, -1])
         self.train(was)

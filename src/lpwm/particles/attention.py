@@ -131,12 +131,17 @@ class ParticleAttentionEncoder(nn.Module):
         self.particle_embeddings = nn.Parameter(
             torch.randn(1, 1, n_tokens if per_particle_embed else 1, d) * std)
         self.ctx_cnn_enc = CNNEncoder(cfg.channels, cfg.bg_base_ch, cfg.bg_ch_mult,
-                                      cfg.bg_final_cnn_ch, pad_mode=cfg.pad_mode)
+                                      cfg.bg_final_cnn_ch, pad_mode=cfg.pad_mode, **cfg.cnn_blocks())
         side = cfg.image_size // 2 ** (len(cfg.bg_ch_mult) - 1)
-        if d % (side * side):
-            raise ValueError(f"mlp_hidden_dim={d} must be a multiple of the image-context map's "
-                             f"{side}x{side} cells (image_size and bg_ch_mult)")
-        self.to_latent = nn.Conv2d(cfg.bg_final_cnn_ch, d // (side * side), 1)
+        cells = side * side
+        # the image-context token: a 1x1 conv to D_e/(h*w) channels when D_e is a multiple of the
+        # map's cells, else the flattened map through a two-layer MLP (the reference's rule)
+        if d % cells == 0:
+            self.to_latent = nn.Conv2d(cfg.bg_final_cnn_ch, d // cells, 1)
+            self.to_latent_lin = None
+        else:
+            self.to_latent = None
+            self.to_latent_lin = mlp2(cfg.bg_final_cnn_ch * cells, d, d)
         self.basic_particle_proj = ParticleTokenProjection(
             cfg.feat_dim, cfg.bg_feat_dim, d, d, depth=False, score=True, origin=with_origin,
             order="attributes", mask_inputs=True, mask_init_std=0.2)
@@ -152,7 +157,9 @@ class ParticleAttentionEncoder(nn.Module):
         k = pos.shape[1]
         pt = self.basic_particle_proj(pos, scale, feat, transp=transp, origin=origin, score=score)
         bt = self.basic_particle_proj.project_bg(bg_mu)
-        ctx = self.to_latent(run_cnn(self.ctx_cnn_enc, x)).flatten(1)
+        ctx = run_cnn(self.ctx_cnn_enc, x)
+        ctx = (self.to_latent(ctx).flatten(1) if self.to_latent is not None
+               else self.to_latent_lin(ctx.flatten(1)))
         tokens = torch.cat([pt + self.particle_embeddings[0], (bt + self.bg_embeddings[0, 0])[:, None],
                             (ctx + self.ctx_embeddings[0, 0])[:, None]], 1)
         if self.n_views > 1:

@@ -28,42 +28,53 @@ from lpwm.nn.layers import mlp2
 from lpwm.particles.spatial import channels_last, run_cnn
 
 
-class GlimpseDecoder(nn.Module):
-    """z_f [N, d_obj] -> RGBA glimpse [N, 4, S, S] (α, then RGB), all through a sigmoid."""
+class _LatentToMap(nn.Module):
+    """A latent [N, d] -> a feature map [N, c, r, r] (reference-spec 1.1 "fc vs fcn").
+
+    With `ParticleConfig.map_projection` (d a multiple of r*r) the latent is reshaped to
+    c = d/(r*r) channels, without parameters; otherwise `from_latent_lin`, a two-layer GELU MLP
+    (hidden `mlp_hidden_dim`), gives `ch` channels. `channels` is the c the CNN receives.
+    """
+
+    def __init__(self, cfg: ParticleConfig, d_in: int, ch: int, res: int):
+        super().__init__()
+        self.res = res
+        if cfg.map_projection(d_in, res * res):
+            self.channels = d_in // (res * res)
+            self.from_latent_lin = None
+        else:
+            self.channels = ch
+            self.from_latent_lin = mlp2(d_in, cfg.mlp_hidden_dim, ch * res * res)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        if self.from_latent_lin is not None:
+            z = self.from_latent_lin(z)
+        return z.reshape(-1, self.channels, self.res, self.res)
+
+
+class GlimpseDecoder(_LatentToMap):
+    """z_f [N, d_obj] -> RGBA glimpse [N, 4, S, S]: α through a sigmoid, RGB through a sigmoid
+    (in [0, 1]) or, with ``normalize_rgb``, a tanh (in [-1, 1])."""
 
     def __init__(self, cfg: ParticleConfig):
-        super().__init__()
         s, r = cfg.glimpse_size, cfg.obj_res_from_fc
         n_up = int(math.log2(s) - math.log2(r))
         if 2 ** n_up * r != s:
             raise ValueError(f"glimpse size {s} px must be obj_res_from_fc={r} times a power of 2")
-        self.res = r
-        self.z_ch = cfg.obj_final_cnn_ch
-        self.from_latent_lin = mlp2(cfg.feat_dim, cfg.mlp_hidden_dim, self.z_ch * r * r)
-        self.cnn = CNNDecoder(self.z_ch, cfg.obj_base_ch, cfg.obj_ch_mult[:n_up + 1],
-                              out_ch=cfg.channels + 1, pad_mode="replicate")
+        super().__init__(cfg, cfg.feat_dim, cfg.obj_final_cnn_ch, r)
+        self.cnn = CNNDecoder(self.channels, cfg.obj_base_ch, cfg.obj_ch_mult[:n_up + 1],
+                              out_ch=cfg.channels + 1, pad_mode="replicate", **cfg.cnn_blocks())
         self.normalize_rgb = cfg.normalize_rgb
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        h = self.from_latent_lin(z).reshape(-1, self.z_ch, self.res, self.res)
-        out = _decoder_cnn(self.cnn, h)
+        out = _decoder_cnn(self.cnn, super().forward(z))
         alpha = torch.sigmoid(out[:, :1])
         rgb = torch.tanh(out[:, 1:]) if self.normalize_rgb else torch.sigmoid(out[:, 1:])
         return torch.cat([alpha, rgb], 1)
 
 
-class _LatentToMap(nn.Module):
-    def __init__(self, d_in: int, hidden: int, ch: int, res: int):
-        super().__init__()
-        self.ch, self.res = ch, res
-        self.from_latent_lin = mlp2(d_in, hidden, ch * res * res)
-
-    def forward(self, z):
-        return self.from_latent_lin(z).reshape(-1, self.ch, self.res, self.res)
-
-
 class BackgroundDecoder(nn.Module):
-    """z_bg [N, d_bg] -> background image [N, C, H, W] (sigmoid)."""
+    """z_bg [N, d_bg] -> background image [N, C, H, W] (sigmoid; tanh with ``normalize_rgb``)."""
 
     def __init__(self, cfg: ParticleConfig):
         super().__init__()
@@ -71,14 +82,25 @@ class BackgroundDecoder(nn.Module):
         n_up = int(math.log2(cfg.image_size) - math.log2(r))
         if 2 ** n_up * r != cfg.image_size:
             raise ValueError(f"image_size {cfg.image_size} must be bg_res_from_fc={r} times a power of 2")
-        self.latent_to_feat_map = _LatentToMap(cfg.bg_feat_dim, cfg.mlp_hidden_dim, cfg.bg_final_cnn_ch, r)
-        self.cnn = CNNDecoder(cfg.bg_final_cnn_ch, cfg.bg_base_ch, cfg.bg_ch_mult[:n_up + 1],
-                              out_ch=cfg.channels, pad_mode="replicate")
+        self.latent_to_feat_map = _LatentToMap(cfg, cfg.bg_feat_dim, cfg.bg_final_cnn_ch, r)
+        self.cnn = CNNDecoder(self.latent_to_feat_map.channels, cfg.bg_base_ch,
+                              cfg.bg_ch_mult[:n_up + 1], out_ch=cfg.channels, pad_mode="replicate",
+                              **cfg.cnn_blocks())
         self.normalize_rgb = cfg.normalize_rgb
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         out = _decoder_cnn(self.cnn, self.latent_to_feat_map(z))
         return torch.tanh(out) if self.normalize_rgb else torch.sigmoid(out)
+
+
+def to_model_pixels(x: torch.Tensor, normalize_rgb: bool) -> torch.Tensor:
+    """Frames in [0, 1] -> the model's pixel range: 2x - 1 with ``normalize_rgb``, else x."""
+    return 2.0 * x - 1.0 if normalize_rgb else x
+
+
+def to_rgb(x: torch.Tensor, normalize_rgb: bool) -> torch.Tensor:
+    """The model's pixels -> [0, 1]: (clamp(x, -1, 1) + 1) / 2 with ``normalize_rgb``, else x."""
+    return (x.clamp(-1.0, 1.0) + 1.0) / 2.0 if normalize_rgb else x
 
 
 def _decoder_cnn(cnn: nn.Module, h: torch.Tensor) -> torch.Tensor:

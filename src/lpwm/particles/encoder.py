@@ -30,10 +30,34 @@ def _cnn_out_side(side: int, ch_mult: tuple[int, ...]) -> int:
 
 
 def _glimpse_cnn(cfg: ParticleConfig) -> tuple[CNNEncoder, int]:
-    """The CNN shared by the attribute and appearance encoders, and its flattened output size."""
+    """The CNN shared by the attribute and appearance encoders, and its output's cells h*w."""
     cnn = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult, cfg.obj_final_cnn_ch,
-                     pad_mode=cfg.pad_mode)
-    return cnn, cfg.obj_final_cnn_ch * _cnn_out_side(cfg.glimpse_size, cfg.obj_ch_mult) ** 2
+                     pad_mode=cfg.pad_mode, **cfg.cnn_blocks())
+    return cnn, _cnn_out_side(cfg.glimpse_size, cfg.obj_ch_mult) ** 2
+
+
+def build_map_to_latent(owner: nn.Module, cfg: ParticleConfig, channels: int, cells: int,
+                        latent_dim: int) -> None:
+    """Give `owner` the projection of a CNN feature map [N, C, h, w] to a latent [N, d]
+    (reference-spec 1.1 "fc vs fcn"; the reference's names, so that weights load by name).
+
+    With `ParticleConfig.map_projection` (d a multiple of the h*w cells): a 1x1 conv
+    `owner.to_latent` to d/(h*w) channels, flattened channel-major. Otherwise `owner.to_mu`, a
+    two-layer GELU MLP (hidden `mlp_hidden_dim`) on the flattened map.
+    """
+    if cfg.map_projection(latent_dim, cells):
+        owner.to_latent = nn.Conv2d(channels, latent_dim // cells, 1)
+        owner.to_mu = None
+    else:
+        owner.to_latent = None
+        owner.to_mu = mlp2(channels * cells, cfg.mlp_hidden_dim, latent_dim)
+
+
+def map_to_latent(owner: nn.Module, f: torch.Tensor) -> torch.Tensor:
+    """Apply the projection `build_map_to_latent` gave `owner`: f [N, C, h, w] -> [N, d]."""
+    if owner.to_latent is not None:
+        return owner.to_latent(f).flatten(1)
+    return owner.to_mu(f.flatten(1))
 
 
 class KeypointProposals(nn.Module):
@@ -48,7 +72,7 @@ class KeypointProposals(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.enc = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult_prior, 1,
-                              pad_mode="replicate")
+                              pad_mode="replicate", **cfg.cnn_blocks())
 
     def forward(self, x: torch.Tensor):
         n = x.shape[0]
@@ -71,7 +95,8 @@ class AttributeEncoder(nn.Module):
     def __init__(self, cfg: ParticleConfig):
         super().__init__()
         self.cfg = cfg
-        self.cnn, flat = _glimpse_cnn(cfg)
+        self.cnn, cells = _glimpse_cnn(cfg)
+        flat = cfg.obj_final_cnn_ch * cells
         hid = cfg.mlp_hidden_dim
         self.xy_head = mlp2(flat, hid, 4)
         self.scale_xy_head = mlp2(flat, hid, 4)
@@ -113,14 +138,14 @@ class AppearanceEncoder(nn.Module):
     def __init__(self, cfg: ParticleConfig):
         super().__init__()
         self.cfg = cfg
-        self.cnn, flat = _glimpse_cnn(cfg)
-        self.to_mu = mlp2(flat, cfg.mlp_hidden_dim, cfg.feat_dim)
+        self.cnn, cells = _glimpse_cnn(cfg)
+        build_map_to_latent(self, cfg, cfg.obj_final_cnn_ch, cells, cfg.feat_dim)
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor, scale_logit: torch.Tensor):
         n, k = pos.shape[:2]
         gl = extract_glimpses(x, pos, torch.sigmoid(scale_logit), self.cfg.glimpse_size, "border")
-        f = run_cnn(self.cnn, gl.reshape(n * k, *gl.shape[2:])).flatten(1)
-        return gl, self.to_mu(f).float().reshape(n, k, -1)
+        f = run_cnn(self.cnn, gl.reshape(n * k, *gl.shape[2:]))
+        return gl, map_to_latent(self, f).float().reshape(n, k, -1)
 
 
 class BackgroundEncoder(nn.Module):
@@ -132,12 +157,12 @@ class BackgroundEncoder(nn.Module):
     def __init__(self, cfg: ParticleConfig):
         super().__init__()
         self.bg_cnn_enc = CNNEncoder(cfg.channels, cfg.bg_base_ch, cfg.bg_ch_mult,
-                                     cfg.bg_final_cnn_ch, pad_mode=cfg.pad_mode)
-        flat = cfg.bg_final_cnn_ch * _cnn_out_side(cfg.image_size, cfg.bg_ch_mult) ** 2
-        self.to_mu = mlp2(flat, cfg.mlp_hidden_dim, cfg.bg_feat_dim)
+                                     cfg.bg_final_cnn_ch, pad_mode=cfg.pad_mode, **cfg.cnn_blocks())
+        cells = _cnn_out_side(cfg.image_size, cfg.bg_ch_mult) ** 2
+        build_map_to_latent(self, cfg, cfg.bg_final_cnn_ch, cells, cfg.bg_feat_dim)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return self.to_mu(run_cnn(self.bg_cnn_enc, x * mask).flatten(1)).float()
+        return map_to_latent(self, run_cnn(self.bg_cnn_enc, x * mask)).float()
 
 
 @torch.no_grad()

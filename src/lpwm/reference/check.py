@@ -10,6 +10,14 @@ depending on the thread count); scalar losses 1e-5 relative (they are float32 su
 1e4 terms, whose rounding alone exceeds 1e-4 absolute); gradients 1e-4 + 1e-4 * max|g_ref| per
 tensor, the fixtures' own suggestion (float32 sums in a thread-dependent order move a gradient
 entry of size ~4 by ~1e-4; docs/reference.md, "Tolerances").
+
+Two quantities get the same relative precision as the losses because their rounding grows with
+their size. The Beta concentrations of the transparency (`*transp_a*`, `*transp_b*`) are
+exponentials of the transparency logit (up to r_max = 100): each element within
+max(1e-4, 1e-5 |ref|). `loss_obj_reg` = (sum_m z_t)^2 is a square, which doubles the relative
+error of the sum: 2e-5 relative. (Measured on lpwm_normrgb, where b reaches 79: the reference
+implementation itself, run on another CPU than the one that recorded the fixture, is 1.5e-4
+off in b and 1.2e-5 relative off in loss_obj_reg; lpwm is within 1.2e-5 and 1e-7 of that run.)
 """
 from __future__ import annotations
 
@@ -29,6 +37,7 @@ from lpwm.world_model import WorldModel
 TOL_ABS = 1e-4
 TOL_ROLLOUT_FRAMES = 3e-4
 TOL_LOSS_REL = 1e-5
+TOL_OBJ_REG_REL = 2e-5  # (sum z)^2 doubles the relative error of the sum
 
 
 @dataclass
@@ -65,8 +74,12 @@ def _cond(case: ReferenceCase):
                 goal=get("x_goal") if "x_goal" in has else None)
 
 
-def _forward_map(out) -> dict[str, torch.Tensor]:
+def _forward_map(out, model: WorldModel | None = None) -> dict[str, torch.Tensor]:
+    """Our tensors under the fixture's names. The reference records the decoder's pixels in
+    the model's range, except the foreground, which it maps back to [0, 1] (`model.to_rgb`, a
+    no-op unless normalize_rgb)."""
     p = out.post
+    fg = out.render.fg if model is None else model.to_rgb(out.render.fg)
     m = {"prop/kp": p.kp, "prop/var": p.kp_var, "prop/heatmap": p.heatmap,
          "post/z_anchor": p.anchor, "post/offset_mu": p.offset_mu, "post/offset_logvar": p.offset_logvar,
          "post/pos_mu": p.pos_mu, "post/z_pos": p.z_pos, "post/scale_mu": p.scale_mu,
@@ -78,7 +91,8 @@ def _forward_map(out) -> dict[str, torch.Tensor]:
          "post/bg_enc_mu": p.bg_enc_mu, "post/bg_enc_mask": p.bg_enc_mask, "post/app_glimpses": p.app_glimpses,
          "attr/glimpses": p.attr_glimpses, "filter/V": p.V, "filter/V_parts": p.V_parts,
          "dec/rec": out.rec, "dec/glimpses_rgba": out.render.glimpses, "dec/alpha_masks": out.render.alpha_masks,
-         "dec/bg_mask": out.render.bg_mask, "dec/fg": out.render.fg, "dec/bg_rec": out.render.bg}
+         "dec/bg_mask": out.render.bg_mask, "dec/fg": fg,
+         "dec/bg_rec": out.render.bg}
     if p.enc_idx is not None:
         m["filter/enc_idx"] = p.enc_idx[:, 0]
     else:
@@ -103,7 +117,12 @@ def _cmp(name: str, ours: torch.Tensor, ref: torch.Tensor, n_frames: int | None 
         ref = ref[:, :n_frames]  # goal cases record the goal frame last; it is checked via goal_proj
     if ours.numel() != ref.numel():
         return Check(name, float("inf"), tol, "shape")
-    return Check(name, (ours.reshape(ref.shape).double() - ref.double()).abs().max().item(), tol)
+    diff = (ours.reshape(ref.shape).double() - ref.double()).abs()
+    if "transp_a" in name or "transp_b" in name:  # exponentials: elementwise relative floor
+        tols = torch.clamp(TOL_LOSS_REL * ref.double().abs(), min=tol)
+        worst = int(torch.argmax(diff / tols))
+        return Check(name, diff.flatten()[worst].item(), tols.flatten()[worst].item())
+    return Check(name, diff.max().item(), tol)
 
 
 def run_checks(path: str | Path) -> list[Check]:
@@ -118,7 +137,7 @@ def run_checks(path: str | Path) -> list[Check]:
     for mode in ("normal", "warmup"):
         out = model(x, deterministic=True, **cond)
         if mode == "normal":
-            for k, v in _forward_map(out).items():
+            for k, v in _forward_map(out, model).items():
                 if k in case.outputs:
                     checks.append(_cmp(k, v, case.out(k), x.shape[1]))
         loss, logs = elbo(out, x, model.cfg.particles, _loss_cfg(case), warmup=(mode == "warmup"))
@@ -126,7 +145,8 @@ def run_checks(path: str | Path) -> list[Check]:
             key = f"loss/{mode}/{k}"
             if key in case.outputs:
                 r = float(case.outputs[key])
-                checks.append(Check(key, abs(float(v) - r) / max(abs(r), 1e-6), TOL_LOSS_REL, "rel"))
+                tol = TOL_OBJ_REG_REL if k == "loss_obj_reg" else TOL_LOSS_REL
+                checks.append(Check(key, abs(float(v) - r) / max(abs(r), 1e-6), tol, "rel"))
         if mode == "normal" and (case.path / "grads.npz").is_file():
             checks += _grad_checks(model, loss, case)
     if case.rollout is not None:

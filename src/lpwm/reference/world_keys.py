@@ -26,7 +26,7 @@ from typing import Mapping, Optional
 
 import torch
 
-from lpwm.config import ParticleConfig, WorldConfig
+from lpwm.reference.options import configs_from_model_kwargs  # noqa: F401 (re-exported)
 
 _CTX_RENAMES = (("posterior_decoder.context_head.1.", "posterior_head."),
                 ("prior_decoder.context_head.1.", "prior_head."),
@@ -81,39 +81,3 @@ def load_world_weights(ctx: torch.nn.Module, dyn: torch.nn.Module,
     ctx_sd, dyn_sd = world_state_dicts(reference)
     ctx.load_state_dict(ctx_sd, strict=True)
     dyn.load_state_dict(dyn_sd, strict=True)
-
-
-def configs_from_model_kwargs(kw: Mapping) -> tuple[ParticleConfig, WorldConfig]:
-    """ParticleConfig and WorldConfig from a reference `models.DLP(**model_kwargs)` dict
-    (`<case>/config.json -> model_kwargs`). Missing keys take the reference's defaults."""
-    image_size, patch_size = kw["image_size"], kw["patch_size"]
-    n_patches = kw.get("n_kp_per_patch", 1) * (image_size // patch_size) ** 2
-    horizon = kw.get("timestep_horizon", 1)
-    particles = ParticleConfig(
-        image_size=image_size, channels=kw.get("cdim", 3), patch_size=patch_size,
-        n_particles=min(n_patches, kw["n_kp_prior"]), n_render=kw["n_kp_enc"],
-        anchor_s=kw["anchor_s"], feat_dim=kw["learned_feature_dim"],
-        bg_feat_dim=kw.get("learned_bg_feature_dim") or kw["learned_feature_dim"],
-        obj_res_from_fc=kw["obj_res_from_fc"], obj_ch_mult_prior=tuple(kw["obj_ch_mult_prior"]),
-        obj_ch_mult=tuple(kw["obj_ch_mult"]), obj_base_ch=kw["obj_base_ch"],
-        obj_final_cnn_ch=kw["obj_final_cnn_ch"], bg_res_from_fc=kw["bg_res_from_fc"],
-        bg_ch_mult=tuple(kw["bg_ch_mult"]), bg_base_ch=kw["bg_base_ch"],
-        bg_final_cnn_ch=kw["bg_final_cnn_ch"], mlp_hidden_dim=kw["mlp_hidden_dim"],
-        enc_layers=kw.get("pint_enc_layers", 1), enc_heads=kw.get("pint_enc_heads", 1),
-        pad_mode=kw.get("pad_mode", "zeros"), normalize_rgb=kw.get("normalize_rgb", False),
-        scale_std=kw.get("scale_std", 0.3), offset_std=kw.get("offset_std", 0.2),
-        obj_on_alpha=kw.get("obj_on_alpha", 0.01), obj_on_beta=kw.get("obj_on_beta", 0.01),
-        obj_on_min=float(kw.get("obj_on_min", 1e-4)), obj_on_max=float(kw.get("obj_on_max", 100)),
-        n_views=kw.get("n_views", 1))
-    world = WorldConfig(
-        horizon=horizon, context_dim=kw.get("context_dim", 7) if horizon > 1 else 0,
-        dim=kw["pint_dim"], ctx_layers=kw["pint_ctx_layers"], ctx_heads=kw["pint_ctx_heads"],
-        dyn_layers=kw["pint_dyn_layers"], dyn_heads=kw["pint_dyn_heads"],
-        dropout=kw.get("dropout", 0.1), ctx_pool=kw.get("ctx_pool_mode", "none"),
-        predict_delta=kw.get("predict_delta", False),
-        action_dim=kw.get("action_dim", 0) if kw.get("action_condition") else 0,
-        language_dim=kw.get("language_embed_dim", 0) if kw.get("language_condition") else 0,
-        language_max_len=kw.get("language_max_len", 64),
-        goal_condition=bool(kw.get("img_goal_condition", False)),
-        language_padding_mask=False, text_encoder="precomputed")  # the reference: no mask
-    return particles, world

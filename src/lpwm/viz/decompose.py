@@ -72,7 +72,8 @@ def decompose(model, x: torch.Tensor) -> Decomposition:
     ids = idx if post.enc_idx is None else torch.gather(post.enc_idx, -1, idx)
 
     return Decomposition(
-        images=flat(x), rec=flat(rend.rec), fg=flat(rend.fg), bg=flat(rend.bg),
+        images=flat(x), rec=flat(model.to_rgb(rend.rec)), fg=flat(model.to_rgb(rend.fg)),
+        bg=flat(model.to_rgb(rend.bg)),
         bg_mask=flat(rend.bg_mask), masks=flat(rend.alpha_masks), proposals=flat(post.kp),
         pos=sel(post.z_pos).float().cpu(), scale=sel(post.z_scale).float().cpu(),
         transp=sel(post.z_transp)[..., 0].float().cpu(), depth=sel(post.z_depth)[..., 0].float().cpu(),
