@@ -10,6 +10,7 @@ from lpwm.presets import PAPER_DIR
 from lpwm.reference.convert import config_from_hparams, convert_key, load_reference_checkpoint
 from lpwm.reference.fixtures import load_state_dict_npz, reference_case_dir
 from lpwm.reference.hparams import REQUIRED, SCRIPT_KEYS
+from lpwm.reference.options import configs_from_model_kwargs
 
 CONFIGS = PAPER_DIR  # the reference's configs/*.json, shipped as the paper presets
 TRAINING = {"recon_loss_type": "mse", "beta_kl": 0.08, "beta_rec": 1.0, "beta_dyn": 0.2,
@@ -62,8 +63,6 @@ def test_unknown_keys_and_bad_values_are_named():
 REFUSED = [("ctx_pool_mode", "last", "pools its output tokens"),
            ("ctx_pool_mode", "token", "a single token's output"),
            ("ctx_pool_mode", "mlp", "an MLP over all tokens"),
-           ("ctx_pool_mode", "max", "pools its output tokens"),  # the reference asserts on it
-           ("ctx_pool_mode", "attn", "pools its output tokens"),  # lpwm's own ablation
            ("context_dist", "beta", "distribution of the latent actions"),
            ("context_dist", "categorical", "distribution of the latent actions"),
            ("features_dist", "categorical", "distribution of the particles' and background's"),
@@ -82,6 +81,17 @@ def test_refused_options_say_what_they_are(key, value, what):
     msg = str(e.value)
     assert msg.startswith(f"ogbench.json: {key}={value!r} is not implemented in lpwm: ")
     assert what in msg
+
+
+@pytest.mark.skipif(not _configs(), reason="reference configs not found")
+@pytest.mark.parametrize("value", ["max", "attn"])  # attn: lpwm's own pooling ablation
+def test_values_the_reference_rejects_are_refused(value):
+    h = json.loads((CONFIGS / "ogbench.json").read_text())
+    msg = f"ctx_pool_mode='{value}' is not a value the reference's models.DLP accepts"
+    with pytest.raises(ConfigError, match=msg):
+        config_from_hparams({**h, "ctx_pool_mode": value})
+    with pytest.raises(ConfigError, match=msg):  # models.DLP asserts it in single-image models too
+        configs_from_model_kwargs({"timestep_horizon": 1, "ctx_pool_mode": value})
 
 
 @pytest.mark.skipif(not _configs(), reason="reference configs not found")

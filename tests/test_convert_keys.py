@@ -90,6 +90,13 @@ def _alternative(key: str, value):
     raise AssertionError(f"no alternative value for {key}={value!r}; add one to ALT")
 
 
+def _names_a_refusal(msg: str, key: str) -> bool:
+    """A refusal names the key and says lpwm does not implement the value, or that the
+    reference itself rejects it."""
+    return key in msg and ("is not implemented in lpwm: " in msg
+                           or "is not a value the reference's models.DLP accepts" in msg)
+
+
 def _convert(h: dict) -> dict:
     return config_from_hparams(h, "test").to_dict()
 
@@ -195,7 +202,7 @@ def test_every_key_changes_the_config_is_ignored_or_is_refused(key):
         out = _convert(h)
     except ConfigError as e:
         assert not ignored, f"{key} is ignored but its value was refused: {e}"
-        assert key in str(e) and "not implemented in lpwm" in str(e), str(e)
+        assert _names_a_refusal(str(e), key), str(e)
         return
     assert (out == base) == ignored, f"{key}: ignored={ignored} but the config " \
         f"{'did not change' if out == base else 'changed'}"
@@ -263,7 +270,7 @@ def test_every_constructor_keyword_changes_the_model_is_ignored_or_is_refused(na
         out = configs_from_model_kwargs({**start, name: alt})
     except ConfigError as e:
         assert CONSTRUCTOR[name].fate == "map", f"{name} is ignored but was refused: {e}"
-        assert name in str(e) and "not implemented in lpwm" in str(e), str(e)
+        assert _names_a_refusal(str(e), name), str(e)
         return
     ignored = CONSTRUCTOR[name].fate == "ignore"
     assert (out == base) == ignored, f"{name}: ignored={ignored}, the config " \

@@ -181,6 +181,10 @@ def check_supported(k: Mapping, source: str, names: Optional[Mapping[str, str]] 
     maps a keyword to the key the user wrote (e.g. ctx_dist -> context_dist), for messages."""
     names = names or {}
     dynamic = k["timestep_horizon"] > 1
+    for name, accepted in _REFERENCE_ACCEPTS.items():
+        if k[name] not in accepted:
+            raise ConfigError(f"{source}: {names.get(name, name)}={k[name]!r} is not a value the "
+                              f"reference's models.DLP accepts (it asserts one of {list(accepted)})")
     for name, spec in CONSTRUCTOR.items():
         if spec.supported is not None and not spec.supported(k[name]):
             if not dynamic and name in _DYNAMIC_ONLY:
@@ -189,6 +193,10 @@ def check_supported(k: Mapping, source: str, names: Optional[Mapping[str, str]] 
     check_combinations(k, source, names)
 
 
+# values models.DLP.__init__ asserts (models.py:322-330), single-image models included
+_REFERENCE_ACCEPTS = {"ctx_dist": ("gauss", "beta", "categorical"),
+                      "ctx_pool_mode": ("none", "token", "mlp", "mean", "last"),
+                      "filtering_heuristic": ("distance", "variance", "random", "none")}
 # keywords that only configure the context / dynamics modules (built when timestep_horizon > 1)
 _DYNAMIC_ONLY = {"ctx_dist", "causal_ctx", "ctx_pool_mode", "global_ctx_pool", "particle_score",
                  "null_action_embed", "random_action_condition", "action_in_ctx_module"}
