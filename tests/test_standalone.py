@@ -21,7 +21,7 @@ SELECTED = [
     "tests/test_golden_world.py::test_context_golden[lpwm_goal]",
     "tests/test_golden_world.py::test_policy_rollout_steps[lpwm_multiview]",
     "tests/test_fast_mode.py::test_fast_losses_match_reference[dlp]",
-    "tests/test_convert.py::test_pth_checkpoint_round_trip",
+    "tests/test_convert.py::test_pth_checkpoint_round_trip[dlp]",
     "tests/test_presets.py::test_every_reference_config_is_a_preset",
 ]
 

@@ -55,12 +55,12 @@ class ParticleConfig:
     # glimpse and background colours); losses compare in [-1, 1], rollout frames come back in
     # [0, 1] (clamped)
     normalize_rgb: bool = False
-    # CNN blocks (reference-spec 1.1; the paper's configs: plain blocks, one per level, no middle)
+    # CNN blocks (docs/reference.md §2.1; the paper's configs: plain blocks, one per level, no middle)
     use_resblock: bool = False  # pre-activation residual blocks instead of conv-GN-GELU
     num_res_blocks: int = 1  # blocks per encoder level (the decoders have one more)
     cnn_mid_blocks: bool = False  # two more blocks at the CNNs' lowest resolution
     # latent <-> feature-map projections of the glimpse and background encoders and decoders
-    # (reference-spec 1.1 "fc vs fcn"): "mlp" always uses the two-layer MLP; "reference" uses a
+    # (docs/reference.md §2.1): "mlp" always uses the two-layer MLP; "reference" uses a
     # 1x1 conv (encoders) or a plain reshape (decoders) when the latent size is a multiple of the
     # feature map's cells, else the MLP. (The image-context token of the particle attention
     # always follows the reference's rule.)

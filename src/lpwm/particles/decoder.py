@@ -29,7 +29,7 @@ from lpwm.particles.spatial import channels_last, run_cnn
 
 
 class _LatentToMap(nn.Module):
-    """A latent [N, d] -> a feature map [N, c, r, r] (reference-spec 1.1 "fc vs fcn").
+    """A latent [N, d] -> a feature map [N, c, r, r] (docs/reference.md §2.1).
 
     With `ParticleConfig.map_projection` (d a multiple of r*r) the latent is reshaped to
     c = d/(r*r) channels, without parameters; otherwise `from_latent_lin`, a two-layer GELU MLP

@@ -39,7 +39,7 @@ def _glimpse_cnn(cfg: ParticleConfig) -> tuple[CNNEncoder, int]:
 def build_map_to_latent(owner: nn.Module, cfg: ParticleConfig, channels: int, cells: int,
                         latent_dim: int) -> None:
     """Give `owner` the projection of a CNN feature map [N, C, h, w] to a latent [N, d]
-    (reference-spec 1.1 "fc vs fcn"; the reference's names, so that weights load by name).
+    (docs/reference.md §2.1; the reference's names, so that weights load by name).
 
     With `ParticleConfig.map_projection` (d a multiple of the h*w cells): a 1x1 conv
     `owner.to_latent` to d/(h*w) channels, flattened channel-major. Otherwise `owner.to_mu`, a

@@ -104,7 +104,7 @@ SCRIPT_KEYS: dict[str, ScriptKey] = {
     "num_static_frames": ScriptKey(REQUIRED, "loss:n_static_frames", lpwm_only=True),
     "ep_done_mask": ScriptKey(False, "loss:use_done_mask", lpwm_only=True),
     "use_ep_done_mask": ScriptKey(False, "ignore", why=(
-        "the training scripts never read it (they read ep_done_mask; reference-spec 2), so the "
+        "the training scripts never read it (they read ep_done_mask; docs/reference.md §4), so the "
         "reference's runs applied no done mask")),
     # optimisation
     "batch_size": ScriptKey(REQUIRED, "data:batch_size"),
@@ -182,8 +182,8 @@ def _loss_config(v: Mapping, source: str) -> LossConfig:
     if fields["use_done_mask"] and v.get("n_views", 1) > 1:
         raise refusal(source, "ep_done_mask", True, (
             "the episode done mask together with n_views > 1, where the reference's "
-            "train_lpwm.py does not fold the mask over the views (a no-op typo, reference-spec "
-            "7), so its loss does not apply it per view"))
+            "train_lpwm.py does not fold the mask over the views (a no-op typo in its "
+            "multi-view branch), so its loss does not apply it per view"))
     for k in ("beta_rec", "beta_kl", "beta_dyn", "beta_obj", "kl_balance", "beta_dyn_rec"):
         if k in fields:
             fields[k] = float(fields[k])
