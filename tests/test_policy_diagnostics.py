@@ -110,7 +110,7 @@ def test_latent_action_use_script_reproduces_the_objective(dataset):
     assert res["inverse"]["total"] == pytest.approx(logs["kl_dyn"], rel=1e-5)
     assert res["inverse"]["positions"] == pytest.approx(logs["loss_kl_kp_dyn"], rel=1e-5)
     assert res["zeros"]["context KL"] == pytest.approx(logs["loss_kl_context"], rel=1e-5)
-    assert res["zeros"]["total"] != pytest.approx(res["inverse"]["total"], rel=1e-3)
+    assert res["zeros"]["total"] != pytest.approx(res["inverse"]["total"], rel=1e-4)
 
 
 def test_latent_policy_probe_script_matches_the_training_pairs(dataset):

@@ -75,6 +75,9 @@ class ParticleConfig:
     # "reference": one logit, geometric interpolation (a*b constant); "paper": two logits, linear.
     transparency_param: str = "reference"
     embed_init_std: float = 0.02
+    # initial conv weights when training from scratch: "reference" (N(0, 0.02) foreground,
+    # N(0, 0.005) background, lpwm.particles.init) or "torch" (PyTorch's default)
+    init: str = "reference"
 
     def validate(self, prefix: str) -> None:
         _positive(self, prefix, ["image_size", "channels", "patch_size", "n_particles", "n_render",
@@ -94,6 +97,7 @@ class ParticleConfig:
         _choice(self, prefix, "pad_mode", ["zeros", "replicate", "reflect", "circular"])
         _choice(self, prefix, "transparency_param", ["reference", "paper"])
         _choice(self, prefix, "latent_projection", ["mlp", "reference"])
+        _choice(self, prefix, "init", ["reference", "torch"])
         if self.num_res_blocks < 1:
             raise ConfigError(f"{prefix}.num_res_blocks={self.num_res_blocks} must be >= 1")
 

@@ -26,6 +26,7 @@ from lpwm.context import ContextModule, ContextOut
 from lpwm.dynamics import DynamicsModule, DynamicsOut
 from lpwm.objective import chamfer, elbo
 from lpwm.particles.decoder import ParticleDecoder, Rendering, to_model_pixels, to_rgb
+from lpwm.particles.init import reference_conv_init
 from lpwm.particles.model import ParticleEncoder, ParticleEncoding, gather_particles
 
 
@@ -79,6 +80,8 @@ class WorldModel(nn.Module):
         if self.dynamic:
             self.context = ContextModule(p, w)
             self.dynamics = DynamicsModule(p, w)
+        if p.init == "reference":
+            reference_conv_init(self.encoder, self.decoder)
         self._perceptual = None
 
     # ------------------------------------------------------------------ encode / decode

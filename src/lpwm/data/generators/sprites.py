@@ -40,8 +40,8 @@ DEFAULTS = {
     "kick_std": 0.02,
     "spin": 0.15,            # angular velocity std, radians per frame
     "spin_change_prob": 0.1,  # chance per sprite and frame of a new angular velocity
-    "texture": 0.18,         # amplitude of the background's waves (0 = a plain colour)
-    "grain": 0.03,           # amplitude of the background's fine fixed noise
+    "texture": 0.12,         # amplitude of the background's waves (0 = a plain colour)
+    "grain": 0.02,           # amplitude of the background's fine fixed noise
 }
 
 

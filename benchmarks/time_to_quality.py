@@ -1,0 +1,193 @@
+"""Time to quality: train from scratch on generated worlds and record, against training time and
+steps, the validation ELBO, `lpwm eval` PSNR / SSIM (cond 2, pred 10) beside copy-last, and
+object discovery (`lpwm.eval.discovery`: the share of objects with an active particle within a
+few pixels, and the IoU of the particles' foreground with the true one).
+
+    .venv/bin/python benchmarks/time_to_quality.py                          # 32x32, 4 worlds
+    .venv/bin/python benchmarks/time_to_quality.py --size 64 --minutes 45 --points 5
+    .venv/bin/python benchmarks/time_to_quality.py --worlds sprites --recipe reference
+
+Each world: `lpwm data make WORLD --episodes 160 --frames 20 --size S` (kept in --work and
+reused), then `lpwm train --preset tiny|small` with the chosen recipe for --minutes of training
+time, split into --points equal segments (the run is checkpointed and resumed exactly between
+them, and measured after each). Time is training time (the trainer's own clock, without the
+measurements); CPU time is reported beside it for loaded machines. The table is printed and
+every point is written to --out (JSON).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+WORLDS = {
+    "sprites": ("sprites", {}),
+    "balls-stochastic": ("balls-stochastic", {"n_balls": 3, "shapes": "mixed"}),
+    "physics2d": ("physics2d", {}),
+    "obj3d": ("obj3d", {}),
+}
+PRESETS = {32: "tiny", 64: "small"}
+# the recipes, as --set overrides on top of the preset's own values ("default": none)
+RECIPES = {
+    "default": [],
+    # this project at the reference's training settings: its learning rate, no warm-ups, the
+    # reference's initialisation (reference.md, "Training recipe")
+    "reference": ["train.lr=8e-5", "train.recipe=reference"],
+}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--worlds", default=",".join(WORLDS),
+                   help=f"comma-separated, from {', '.join(WORLDS)}")
+    p.add_argument("--size", type=int, default=32, choices=sorted(PRESETS))
+    p.add_argument("--minutes", type=float, default=10.0, help="training time per world")
+    p.add_argument("--points", type=int, default=4, help="measurements per world")
+    p.add_argument("--recipe", default="default", choices=sorted(RECIPES))
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="more config overrides (repeatable)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--episodes", type=int, default=160)
+    p.add_argument("--seed", type=int, default=0, help="training seed (data seed stays 0)")
+    p.add_argument("--work", default="/tmp/lpwm-ttq", help="data and run folders")
+    p.add_argument("--out", default="", help="JSON file (default WORK/ttq-SIZE-RECIPE.json)")
+    p.add_argument("--eval-episodes", type=int, default=16, help="test episodes measured")
+    args = p.parse_args(argv)
+    unknown = sorted(set(args.worlds.split(",")) - set(WORLDS))
+    if unknown:
+        p.error(f"--worlds: unknown {', '.join(unknown)}; choose from {', '.join(WORLDS)}")
+    if args.minutes <= 0 or args.points < 1:
+        p.error("--minutes must be > 0 and --points >= 1")
+    return args
+
+
+def make_data(world: str, size: int, episodes: int, work: Path) -> Path:
+    from lpwm.data.generators import generate
+
+    out = work / "data" / f"{world}{size}"
+    if (out / "index.json").exists():
+        return out
+    name, opts = WORLDS[world]
+    generate(name, out, episodes, 20, image_size=size, seed=0, progress=False, **opts)
+    return out
+
+
+def validation_elbo(model, data: Path, cfg, max_batches: int = 20) -> float:
+    """Mean loss over the first windows of the val split, posterior means off (as training)."""
+    import torch
+    from lpwm.data.dataset import WindowDataset, collate
+
+    ds = WindowDataset(str(data), "val", cfg.model.world.horizon + 1)
+    bs, total, n = cfg.data.batch_size, 0.0, 0
+    with torch.no_grad():
+        state = torch.random.get_rng_state()
+        torch.manual_seed(0)
+        for i in range(0, min(len(ds), bs * max_batches), bs):
+            batch = collate([ds[j] for j in range(i, min(i + bs, len(ds)))])
+            loss, _ = model.compute_loss(batch, cfg.loss)
+            total, n = total + float(loss), n + 1
+        torch.random.set_rng_state(state)
+    return total / max(n, 1)
+
+
+def measure(model, data: Path, cfg, eval_episodes: int) -> dict:
+    from lpwm.eval.discovery import DiscoveryUnavailable, object_discovery
+    from lpwm.eval.protocol import EvalSettings, evaluate
+
+    model.eval()
+    t0 = time.monotonic()
+    res = evaluate(model, data, EvalSettings(cond=2, pred=10, lpips=False, split="test",
+                                             max_episodes=eval_episodes))
+    row = {"val_elbo": validation_elbo(model, data, cfg),
+           "psnr": res["model"]["psnr"]["mean"], "ssim": res["model"]["ssim"]["mean"],
+           "copy_psnr": res["copy_last"]["psnr"]["mean"], "copy_ssim": res["copy_last"]["ssim"]["mean"]}
+    try:
+        d = object_discovery(model, data, split="test", max_episodes=eval_episodes)
+        row.update(found=d.found, fg_iou=d.fg_iou, active=d.active_per_frame,
+                   objects=d.objects_per_frame)
+    except (DiscoveryUnavailable, AttributeError):  # a model without particles (DVAE)
+        row.update(found=None, fg_iou=None, active=None, objects=None)
+    row["measure_s"] = round(time.monotonic() - t0, 1)
+    return row
+
+
+def train_world(world: str, args, work: Path) -> list[dict]:
+    import torch
+    from lpwm.config import apply_overrides, get_preset
+    from lpwm.train.trainer import Trainer
+
+    data = make_data(world, args.size, args.episodes, work)
+    run = work / "runs" / f"{world}{args.size}-{args.recipe}-s{args.seed}"
+    seg = args.minutes / args.points
+    cfg = apply_overrides(get_preset(PRESETS[args.size]), RECIPES[args.recipe] + args.set + [
+        f"data.path={data}", "train.steps=10000000", f"train.max_minutes={seg}",
+        f"train.seed={args.seed}", "train.ckpt_every=1000000", "train.eval_every=0"])
+    rows = []
+    cpu = 0.0
+    for k in range(args.points):
+        c0 = time.process_time()
+        if k == 0:
+            tr = Trainer(cfg, run, overwrite=True, progress=False, tensorboard=False)
+        else:
+            tr = Trainer.resume(run, progress=False, tensorboard=False)
+        tr.fit()
+        cpu += time.process_time() - c0
+        state = json.loads(next((run / "checkpoints").glob("step_*/state.json")).read_text())
+        row = {"world": world, "size": args.size, "recipe": args.recipe, "seed": args.seed,
+               "step": tr.step, "train_min": round(state.get("elapsed_s", 0.0) / 60, 2),
+               "cpu_min": round(cpu / 60, 2), "threads": torch.get_num_threads()}
+        row.update(measure(tr.model, data, tr.cfg, args.eval_episodes))
+        rows.append(row)
+        print(format_row(row), flush=True)
+    return rows
+
+
+def _f(v, digits=2, pct=False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "n/a"
+    return f"{100 * v:.0f}%" if pct else f"{v:.{digits}f}"
+
+
+HEADER = ("| world | size | step | train min | CPU min | val ELBO | PSNR (copy) | SSIM (copy) | "
+          "found | fg IoU | met |")
+
+
+def met(row: dict) -> bool:
+    """The targets: PSNR and SSIM above copy-last, at least 90% of the objects found."""
+    return (row["psnr"] > row["copy_psnr"] and row["ssim"] > row["copy_ssim"]
+            and row["found"] is not None and row["found"] >= 0.9)
+
+
+def format_row(r: dict) -> str:
+    return (f"| {r['world']} | {r['size']} | {r['step']} | {r['train_min']:.1f} | "
+            f"{r['cpu_min']:.1f} | {r['val_elbo']:.2f} | {_f(r['psnr'])} ({_f(r['copy_psnr'])}) | "
+            f"{_f(r['ssim'], 3)} ({_f(r['copy_ssim'], 3)}) | {_f(r['found'], pct=True)} | "
+            f"{_f(r['fg_iou'])} | {'yes' if met(r) else 'no'} |")
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    work = Path(args.work)
+    out = Path(args.out or work / f"ttq-{args.size}-{args.recipe}-s{args.seed}.json")
+    rows = []
+    print(HEADER)
+    print("|---" * (HEADER.count("|") - 1) + "|")
+    for world in args.worlds.split(","):
+        rows += train_world(world, args, work)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1) + "\n")
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
