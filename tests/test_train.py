@@ -137,10 +137,12 @@ def test_nan_guard_stops_at_the_step_naming_the_terms(tmp_path):
 
 
 def test_nan_in_the_loss_alone_is_caught_at_the_next_sync(tmp_path):
-    # logs stay finite, so only the device-side check (at log step 6) can see step 5
+    # logs stay finite, so only the device-side check (at log step 6) can see step 5; the
+    # per-step check before backward is off, as on a GPU
     cfg = standin_config(steps=10, log_every=3, ckpt_every=4)
     trainer = make_trainer(tmp_path / "run", cfg,
                            model=StandInModel(nan_at_call=5, nan_in_logs=False))
+    trainer._check_each_step = False
     with pytest.raises(NonFiniteLossError, match=r"step 5: .*loss=nan.*\(step 4\)"):
         trainer.fit()
     assert trainer.step == 6

@@ -43,6 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:  # clear, user-facing errors
         print(f"lpwm {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a full disk, a read-only folder: one line naming the file
+        from lpwm.safety import os_error_message
+
+        print(f"lpwm {args.command}: error: {os_error_message(e)}", file=sys.stderr)
+        return 2
     return int(rc or 0)
 
 

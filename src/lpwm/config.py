@@ -297,6 +297,8 @@ class LpwmConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "LpwmConfig":
+        if not isinstance(d, dict):
+            raise ConfigError(f"expected a config object, got {type(d).__name__}")
         return _from_dict(cls, d, "").validate()
 
     @classmethod
@@ -304,7 +306,7 @@ class LpwmConfig:
         path = Path(path)
         try:
             data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ConfigError(f"{path}: cannot read a JSON config ({e})") from e
         try:
             return cls.from_dict(data)

@@ -8,9 +8,9 @@ import os
 import sys
 
 from lpwm.data.format import DataError
+from lpwm.safety import os_error_message
 
-_ERRORS = (DataError, ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError,
-           KeyError)
+_ERRORS = (DataError, ValueError, OSError, KeyError)  # OSError: missing files, full disks, ...
 
 
 def _parse_opts(pairs) -> dict:
@@ -37,6 +37,8 @@ def _guard(name: str):
                 return int(fn(args) or 0)
             except _ERRORS as e:
                 msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+                if isinstance(e, OSError):
+                    msg = os_error_message(e)
                 print(f"lpwm data {name}: error: {msg}", file=sys.stderr)
                 return 2
         return run

@@ -24,10 +24,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from lpwm.data.format import DataError, load_episode, split_info
+from lpwm.data.format import DataError, check_episode, load_episode, split_info
 from lpwm.types import Batch
 
 _SHORT_POLICIES = ("error", "skip", "pad")
+SHORT_HINT = ("the window is the model's horizon + 1 frames: lower model.world.horizon, use longer "
+              "episodes, or, from Python, WindowDataset(short='skip') to leave such episodes out "
+              "or short='pad' to pad them")
 
 
 class _SplitStore:
@@ -48,18 +51,21 @@ class _SplitStore:
         entries = list(info["episodes"])
         self.excluded: list = []
         keep = []
+        if not entries:
+            raise DataError(f"{self.root}: split {split!r} has no episodes")
         for e in entries:
+            name = e.get("name", e["file"])
             if e["length"] < error_shorter_than:
-                raise DataError(f"{self.root / e['file']} ({e['name']}): {e['length']} frames, shorter than "
-                                f"the window of {error_shorter_than}; pass short='skip' to exclude such "
-                                "episodes or short='pad' to pad them")
+                raise DataError(f"{self.root / e['file']} ({name}): {e['length']} frames, shorter than "
+                                f"the window of {error_shorter_than} frames ({SHORT_HINT})")
             if e["length"] < exclude_shorter_than:
-                self.excluded.append((e["name"], e["length"]))
+                self.excluded.append((name, e["length"]))
             else:
                 keep.append(e)
         if not keep:
-            raise DataError(f"{self.root}: split {split!r} has no usable episodes "
-                            f"({len(self.excluded)} excluded as shorter than {exclude_shorter_than} frames)")
+            raise DataError(f"{self.root}: split {split!r} has no usable episodes: all "
+                            f"{len(self.excluded)} are shorter than the window of "
+                            f"{exclude_shorter_than} frames")
         self.entries = keep
         V = info["views"]
         self.views = list(range(V)) if views is None else [int(v) for v in views]
@@ -89,24 +95,21 @@ class _SplitStore:
         self.goal = np.zeros((len(keep), len(self.views), H, W, 3), np.uint8) if cond["goal"] else None
         self.text_embed = [] if cond["text_embed"] else None
         self.instruction = [] if cond["instruction"] else None
-        self.names = [e["name"] for e in keep]
+        self.names = [e.get("name", e["file"]) for e in keep]
         fields = None if (in_memory or not cached) else [k for k, v in cond.items() if v]
         for i, e in enumerate(keep):
             path = self.root / e["file"]
             ep = load_episode(path, fields)
+            if fields is not None:  # frames come from the cache: check the rest against the header
+                ep.frames = np.broadcast_to(np.zeros((), np.uint8), (e["length"], *ep.frames.shape[1:]))
+            ep = check_episode(ep, path, e["length"], info, split)  # what `lpwm data info` checks
             s, t = self.starts[i], self.starts[i + 1]
             if fields is None:
-                if ep.frames.shape[0] != e["length"]:
-                    raise DataError(f"{path}: has {ep.frames.shape[0]} frames but the index says {e['length']}")
                 self.frames[s:t] = ep.frames[:, self.views]
             for name in ("actions", "states"):
                 dst = getattr(self, name)
                 if dst is not None:
-                    src = getattr(ep, name)
-                    if src is None or src.shape != dst[s:t].shape:
-                        raise DataError(f"{path}: {name} missing or of shape "
-                                        f"{None if src is None else list(src.shape)}, expected {list(dst[s:t].shape)}")
-                    dst[s:t] = src
+                    dst[s:t] = getattr(ep, name)
             self.done[s:t] = ep.done if ep.done is not None else False
             self.done[t - 1] = True  # the last frame of an episode is its last real frame at the latest
             if self.goal is not None:

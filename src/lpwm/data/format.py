@@ -29,6 +29,8 @@ from typing import Iterable, Optional
 
 import numpy as np
 
+from lpwm.safety import cleanup_on_error, path_inside
+
 FORMAT_NAME = "lpwm-episodes"
 FORMAT_VERSION = 1
 INDEX_FILE = "index.json"
@@ -166,11 +168,12 @@ def save_episode(path: str | os.PathLike, ep: Episode, compresslevel: int = COMP
     arrays["meta"] = np.array(json.dumps(ep.meta))
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=compresslevel) as z:
-        for key, arr in arrays.items():
-            with z.open(key + ".npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
-    os.replace(tmp, path)
+    with cleanup_on_error(tmp):  # a full disk must not leave half a file behind
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=compresslevel) as z:
+            for key, arr in arrays.items():
+                with z.open(key + ".npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
+        os.replace(tmp, path)
 
 
 def load_episode(path: str | os.PathLike, fields: Optional[Iterable[str]] = None) -> Episode:
@@ -249,21 +252,90 @@ def read_index(path: str | os.PathLike) -> dict:
                         f"(this lpwm reads version {FORMAT_VERSION})")
     if not isinstance(index.get("splits"), dict):
         raise DataError(f"{ip}: \"splits\" is missing or not an object")
+    for split, info in index["splits"].items():
+        if not _SPLIT_RE.match(split):
+            raise DataError(f"{ip}: split name {split!r}: use letters, digits, '_', '-' or '.' "
+                            "(a split is a folder inside the dataset)")
+        if not isinstance(info, dict):
+            raise DataError(f"{ip}: split {split!r}: expected an object, got {type(info).__name__}")
+    if not isinstance(index.get("meta", {}), dict):
+        raise DataError(f"{ip}: \"meta\" is not an object")
     return index
 
 
 def split_info(root: str | os.PathLike, split: str) -> dict:
-    """The index entry of one split; DataError naming the available splits when it is absent."""
+    """The index entry of one split, checked (`check_split`); DataError naming the available
+    splits when it is absent."""
     index = read_index(root)
     if split not in index["splits"]:
         raise DataError(f"{_index_path(root)}: no split {split!r} (splits: {sorted(index['splits'])})")
-    return index["splits"][split]
+    return check_split(_index_path(root).parent, split, index["splits"][split])
+
+
+_HEADER_INTS = ("views", "height", "width")
+
+
+def check_split(root: Path, split: str, info: dict) -> dict:
+    """A split's index entry with every field a reader uses checked: the episode list (each
+    entry a "file" inside the dataset folder, a "length" >= 1 and a "name"), the frame shape, the
+    conditioning flags and the sizes they imply. Returns `info`; DataError naming index.json, the
+    split and the field otherwise."""
+    where = f"{root / INDEX_FILE}: split {split!r}"
+    eps = info.get("episodes")
+    if not isinstance(eps, list):
+        raise DataError(f"{where}: \"episodes\" is missing or not a list")
+    for k, e in enumerate(eps):
+        at = f"{where}: episode {k}"
+        if not isinstance(e, dict):
+            raise DataError(f"{at}: expected an object with file, length and name")
+        path_inside(root, e.get("file"), f"{at}: file", DataError)
+        n = e.get("length")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise DataError(f"{at}: length: expected an integer >= 1, got {n!r}")
+        if not isinstance(e.get("name", ""), str):
+            raise DataError(f"{at}: name: expected a string, got {e.get('name')!r}")
+    if not eps:
+        return info
+    for key in _HEADER_INTS:
+        v = info.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise DataError(f"{where}: {key}: expected an integer >= 1, got {v!r}")
+    cond = info.get("conditioning")
+    if not isinstance(cond, dict) or any(not isinstance(cond.get(k), bool) for k in OPTIONAL_FIELDS):
+        raise DataError(f"{where}: conditioning: expected an object with true/false for each of "
+                        f"{', '.join(OPTIONAL_FIELDS)}, got {cond!r:.200}")
+    for key, flag in (("action_dim", "actions"), ("text_embed_dim", "text_embed")):
+        v = info.get(key)
+        if cond[flag] and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise DataError(f"{where}: {key}: expected an integer >= 1 (the split has {flag}), "
+                            f"got {v!r}")
+    shape = info.get("state_shape")
+    if cond["states"] and (not isinstance(shape, list) or len(shape) != 2 or any(
+            isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in shape)):
+        raise DataError(f"{where}: state_shape: expected [N, S] (the split has states), got {shape!r}")
+    return info
+
+
+def check_episode(ep: "Episode", path: Path, length: int, header: dict, split: str) -> "Episode":
+    """What `lpwm data info` and the loaders check of one episode read from `path`: dtypes and
+    shapes (`Episode.checked`), the length the index gives, and the views, image size,
+    conditioning and sizes of its split's header. Returns the checked episode; DataError naming
+    the file otherwise."""
+    ep = ep.checked(str(path))
+    if ep.length != length:
+        raise DataError(f"{path}: has {ep.length} frames but the index says {length}")
+    diff = [f"{key} is {val} but split {split!r} has {header.get(key)}"
+            for key, val in _signature(ep).items() if val != header.get(key)]
+    if diff:
+        raise DataError(f"{path}: " + "; ".join(diff))
+    return ep
 
 
 def _write_json_atomic(path: Path, obj) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    with cleanup_on_error(tmp):
+        tmp.write_text(json.dumps(obj, indent=1))
+        os.replace(tmp, path)
 
 
 def _signature(ep: Episode) -> dict:
@@ -406,9 +478,10 @@ def building(out_dir: str | os.PathLike, overwrite: bool):
         ip = Path(out_dir) / INDEX_FILE
         if ip.exists():
             try:
-                for info in read_index(out_dir)["splits"].values():
-                    for e in info["episodes"]:
-                        (Path(out_dir) / e["file"]).unlink(missing_ok=True)
+                root = Path(out_dir)
+                for split, info in read_index(out_dir)["splits"].items():
+                    for e in check_split(root, split, info)["episodes"]:
+                        (root / e["file"]).unlink(missing_ok=True)
             finally:
                 ip.unlink(missing_ok=True)
         raise
@@ -492,35 +565,30 @@ def validate_dataset(path: str | os.PathLike, check_files: bool = True) -> Valid
 
 
 def _validate_split(root: Path, split: str, info: dict, rep: ValidationReport, check_files: bool) -> None:
-    eps = info.get("episodes")
-    if not isinstance(eps, list):
-        rep.errors.append(f"{root / INDEX_FILE}: split {split!r}: \"episodes\" is missing")
+    try:
+        check_split(root, split, info)
+    except DataError as e:
+        rep.errors.append(str(e))
         return
+    eps = info["episodes"]
     header = {k: info.get(k) for k in ("views", "height", "width", "action_dim", "text_embed_dim",
                                         "state_shape", "conditioning")}
-    rep.splits[split] = {"num_episodes": len(eps), "num_frames": int(sum(e.get("length", 0) for e in eps)),
-                         "lengths": [e.get("length", 0) for e in eps], **header}
+    rep.splits[split] = {"num_episodes": len(eps), "num_frames": int(sum(e["length"] for e in eps)),
+                         "lengths": [e["length"] for e in eps], **header}
     if not eps:
         rep.errors.append(f"{root / split}: split {split!r} has no episodes")
     listed = set()
-    for k, entry in enumerate(eps):
-        f = root / entry.get("file", "")
+    for entry in eps:
+        f = root / entry["file"]
         listed.add(f.name)
         if not check_files:
             if not f.is_file():
                 rep.errors.append(f"{f}: episode file is missing")
             continue
         try:
-            ep = load_episode(f).checked(str(f))
+            check_episode(load_episode(f), f, entry["length"], header, split)
         except DataError as e:
             rep.errors.append(str(e))
-            continue
-        if ep.length != entry.get("length"):
-            rep.errors.append(f"{f}: has {ep.length} frames but the index says {entry.get('length')}")
-        diff = [f"{key} is {val} but split {split!r} has {header[key]}"
-                for key, val in _signature(ep).items() if val != header[key]]
-        if diff:
-            rep.errors.append(f"{f}: " + "; ".join(diff))
     d = root / split
     if d.is_dir():
         orphans = sorted(p.name for p in d.iterdir() if _EP_RE.match(p.name) and p.name not in listed)

@@ -37,17 +37,26 @@ def list_images(folder: Path, exclude: Optional[str] = None) -> list[Path]:
                   key=lambda p: natural_key(p.name))
 
 
-def to_rgb(img: Image.Image) -> Image.Image:
-    """Any PIL mode (L, P, RGBA, I;16, ...) -> RGB; alpha is dropped as the reference's [:3] did."""
+def to_rgb(img: Image.Image, where: str = "image") -> Image.Image:
+    """Any PIL mode (L, P, RGBA, I;16, ...) -> RGB; alpha is dropped as the reference's [:3] did.
+
+    16-bit images are scaled by the range of their format (0..65535 -> 0..255), never by their
+    own maximum, so that grey levels keep their values across frames. Modes whose range the file
+    does not state (32-bit integers other than 16-bit PNG, floats) raise DataError naming `where`.
+    """
     if img.mode == "RGB":
         return img
     if img.mode in ("P", "PA"):  # palette (maybe with transparency): through RGBA
         return img.convert("RGBA").convert("RGB")
     if img.mode in ("RGBA", "LA", "L", "1", "CMYK", "YCbCr", "RGBX"):
         return img.convert("RGB")
-    arr = np.asarray(img).astype(np.float64)  # I;16, I, F: rescale to 0..255
-    span = max(float(arr.max()), 1.0)
-    return Image.fromarray((arr / span * 255).round().astype(np.uint8)).convert("RGB")
+    sixteen = img.mode.startswith("I;16") or (img.mode == "I" and img.format == "PNG")
+    if not sixteen:
+        raise DataError(f"{where}: {img.mode} images ({'floats' if img.mode == 'F' else '32-bit integers'})"
+                        " have no fixed range to scale to 8 bits; convert them to 8-bit RGB first")
+    arr = np.asarray(img).astype(np.float64)
+    grey = np.clip(arr / 65535.0 * 255.0, 0, 255).round().astype(np.uint8)
+    return Image.fromarray(grey).convert("RGB")
 
 
 def resize_image(img: Image.Image, size: Optional[int], crop: str = "none",
@@ -77,9 +86,11 @@ def load_image(path, size: Optional[int] = None, crop: str = "none", resample: s
     try:
         with Image.open(path) as im:
             im.load()
-            img = to_rgb(im)
+            img = to_rgb(im, str(path))
     except FileNotFoundError:
         raise DataError(f"{path}: image file is missing") from None
+    except DataError:
+        raise
     except Exception as e:  # PIL raises many types for bad files
         raise DataError(f"{path}: cannot read image ({type(e).__name__}: {e})") from None
     return np.asarray(resize_image(img, size, crop, resample), dtype=np.uint8)

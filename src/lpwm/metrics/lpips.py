@@ -32,6 +32,8 @@ from typing import List, Optional, Sequence
 import torch
 from torch import nn
 
+from lpwm.safety import load_torch_state_dict
+
 from ._weights import PathLike, WeightsNotFoundError, package_file, resolve_file
 from .vgg import TAP_CHANNELS, TORCHVISION_ENV, VGG16Trunk, load_hed_vgg16, load_torchvision_vgg16
 
@@ -79,7 +81,7 @@ def read_lpips_lin(path: PathLike) -> List[torch.Tensor]:
 
     Accepts the LPIPS/torchmetrics keys `lin{k}.model.1.weight` and plain `lin{k}.weight`.
     """
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = load_torch_state_dict(path, "LPIPS lin weights")
     out = []
     for k, c in enumerate(TAP_CHANNELS):
         for key in (f"lin{k}.model.1.weight", f"lin{k}.weight"):
@@ -87,7 +89,7 @@ def read_lpips_lin(path: PathLike) -> List[torch.Tensor]:
                 w = state[key].float().reshape(-1)
                 break
         else:
-            raise KeyError(f"{path} lacks lin{k}.model.1.weight: not a LPIPS lin file")
+            raise ValueError(f"{path} lacks lin{k}.model.1.weight: not a LPIPS lin file")
         if w.numel() != c:
             raise ValueError(f"{path}: lin{k} has {w.numel()} channels, expected {c} (the VGG variant)")
         out.append(w)

@@ -26,6 +26,8 @@ from typing import List, Optional
 import torch
 from torch import nn
 
+from lpwm.safety import load_torch_state_dict
+
 from ._weights import (OFFLINE_ENV, PathLike, WeightsNotFoundError, download_to_hub_cache,
                        downloads_allowed, package_file, resolve_file, torch_hub_checkpoint)
 
@@ -171,13 +173,13 @@ def load_torchvision_vgg16(path: Optional[PathLike] = None) -> VGG16Trunk:
     """VGG16 trunk from a torchvision state dict (see `find_torchvision_vgg16`); ImageNet input
     norm; frozen. Only `features.*` keys are used (the classifier is ignored)."""
     file = find_torchvision_vgg16(path)
-    state = torch.load(file, map_location="cpu", weights_only=True)
+    state = load_torch_state_dict(file, "torchvision VGG16 weights")
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
     trunk = VGG16Trunk(ceil_mode=False, input_norm="imagenet")
     wanted = {k for k in trunk.state_dict() if k.startswith("features.")}
     missing = sorted(wanted - set(state))
     if missing:
-        raise KeyError(f"{file} is not a torchvision VGG16 state dict: missing {missing[:4]}")
+        raise ValueError(f"{file} is not a torchvision VGG16 state dict: missing {missing[:4]}")
     trunk.load_state_dict({k: state[k] for k in wanted})
     return _frozen(trunk)

@@ -30,7 +30,8 @@ import torch
 from lpwm.config import LossConfig, ModelConfig
 from lpwm.objective import elbo
 from lpwm.reference.convert import load_reference_weights
-from lpwm.reference.fixtures import ReferenceCase, load_case
+from lpwm.reference.fixtures import ReferenceCase, load_case, read_npz
+from lpwm.safety import get_field, read_json_file
 from lpwm.reference.world_keys import configs_from_model_kwargs
 from lpwm.world_model import WorldModel
 
@@ -155,27 +156,27 @@ def run_checks(path: str | Path) -> list[Check]:
 
 
 def _grad_checks(model: WorldModel, loss: torch.Tensor, case: ReferenceCase) -> list[Check]:
-    import numpy as np
     from lpwm.reference.convert import convert_key
     model.zero_grad()
     loss.backward()
     params = dict(model.named_parameters())
     out = []
-    with np.load(case.path / "grads.npz") as g:
-        for ref_key in g.files:
-            nk = convert_key(ref_key)
-            if nk is None or nk not in params:
-                continue
-            ref = torch.from_numpy(g[ref_key]).double()
-            ours = params[nk].grad
-            if ours is None:
-                out.append(Check(f"grad/{ref_key}", float("inf"), 0.0))
-                continue
-            tol = TOL_ABS + TOL_ABS * ref.abs().max().item()
-            out.append(Check(f"grad/{ref_key}", (ours.double() - ref).abs().max().item(), tol))
-    info = json.loads((case.path / "grads.json").read_text())
+    grads = read_npz(case.path / "grads.npz")
+    for ref_key, ref_grad in grads.items():
+        nk = convert_key(ref_key)
+        if nk is None or nk not in params:
+            continue
+        ref = torch.from_numpy(ref_grad).double()
+        ours = params[nk].grad
+        if ours is None:
+            out.append(Check(f"grad/{ref_key}", float("inf"), 0.0))
+            continue
+        tol = TOL_ABS + TOL_ABS * ref.abs().max().item()
+        out.append(Check(f"grad/{ref_key}", (ours.double() - ref).abs().max().item(), tol))
+    info = read_json_file(case.path / "grads.json", ValueError)
     total = sum(float(p.grad.double().pow(2).sum()) for p in model.parameters() if p.grad is not None) ** 0.5
-    ref_total = info["total_grad_norm_unique_params"]
+    ref_total = get_field(info, "total_grad_norm_unique_params", float, str(case.path / "grads.json"),
+                      ValueError)
     out.append(Check("grad/total_norm", abs(total - ref_total) / ref_total, TOL_LOSS_REL, "rel"))
     model.zero_grad()
     return out

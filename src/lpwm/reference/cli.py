@@ -34,7 +34,10 @@ def _convert(args) -> int:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: exists and is not empty")
-    model, cfg = load_reference_checkpoint(args.checkpoint, args.hparams)
+    try:
+        model, cfg = load_reference_checkpoint(args.checkpoint, args.hparams)
+    except KeyError as e:  # a state-dict key the converter does not know
+        raise ValueError(f"{args.checkpoint}: {e.args[0] if e.args else e}") from None
     out.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(out / "model.safetensors"))
     cfg.to_json(out / "config.json")

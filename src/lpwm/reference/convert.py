@@ -18,6 +18,7 @@ import torch
 
 from lpwm.reference.hparams import config_from_hparams, config_from_hparams_file  # noqa: F401
 from lpwm.reference.world_keys import is_world_key, map_world_key
+from lpwm.safety import load_torch_state_dict
 
 _SKIP_EXACT = {"logvar_kp", "mu_scale_prior", "logvar_scale_p", "logvar_offset_p", "obj_on_a_p",
                "obj_on_b_p", "encoder_module.scale_anchor", "encoder_module.patch_centers",
@@ -74,7 +75,7 @@ def load_reference_checkpoint(pth: str | Path, hparams: str | Path):
     """(model, config) from a reference checkpoint `.pth` and its `hparams.json`."""
     from lpwm.world_model import build_model
     cfg = config_from_hparams_file(hparams)
-    obj = torch.load(pth, map_location="cpu", weights_only=True)
+    obj = load_torch_state_dict(pth, "reference checkpoint", ValueError)
     if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
         obj = obj["model"]
     if not isinstance(obj, dict):

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lpwm.safety import read_json_file
+
 
 REFERENCE_DIR_ENV = "LPWM_REFERENCE_DIR"
 
@@ -61,23 +63,34 @@ def load_state_dict_npz(folder: Path) -> dict[str, torch.Tensor]:
     for f in (keys_file, npz_file):
         if not f.is_file():
             raise FileNotFoundError(f"{f}: missing fixture file")
-    keys = json.loads(keys_file.read_text())
-    with np.load(npz_file) as sd:
-        arrays = {k: sd[k] for k in sd.files}
-    return {k: torch.from_numpy(np.array(arrays[e.get("alias_of", k)])) for k, e in keys.items()}
+    keys = read_json_file(keys_file, ValueError)
+    arrays = read_npz(npz_file)
+    names = {k: e.get("alias_of", k) if isinstance(e, dict) else None for k, e in keys.items()}
+    missing = sorted(k for k, n in names.items() if n not in arrays)[:5]
+    if missing:
+        raise ValueError(f"{npz_file}: no arrays for the keys {missing} of {keys_file.name}")
+    return {k: torch.from_numpy(np.array(arrays[n])) for k, n in names.items()}
+
+
+def read_npz(path: Path) -> dict[str, np.ndarray]:
+    """Every array of an npz fixture (no pickles); ValueError naming the file when it is missing,
+    truncated or corrupt."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: missing fixture file") from None
+    except Exception as e:  # BadZipFile, zlib.error, EOFError, ValueError: unreadable
+        raise ValueError(f"{path}: unreadable or truncated fixture file ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
 
 
 def load_case(path: str | Path) -> ReferenceCase:
     path = Path(path)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{path}: not a reference case folder (no config.json)")
-    config = json.loads((path / "config.json").read_text())
-    with np.load(path / "inputs.npz") as f:
-        inputs = {k: f[k] for k in f.files}
-    with np.load(path / "outputs.npz") as f:
-        outputs = {k: f[k] for k in f.files}
-    rollout = None
-    if (path / "rollout.npz").is_file():
-        with np.load(path / "rollout.npz") as f:
-            rollout = {k: f[k] for k in f.files}
+    config = read_json_file(path / "config.json", ValueError)
+    inputs = read_npz(path / "inputs.npz")
+    outputs = read_npz(path / "outputs.npz")
+    rollout = read_npz(path / "rollout.npz") if (path / "rollout.npz").is_file() else None
     return ReferenceCase(path, config, load_state_dict_npz(path), inputs, outputs, rollout)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import math
 import os
 import random
 import secrets
@@ -34,18 +35,28 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
+
+from lpwm.safety import (get_field, load_safetensors, os_error_message, path_inside,
+                         read_json_file)
 
 FORMAT = 1
 MODEL_FILE = "model.safetensors"
 OPTIM_FILE = "optim.safetensors"
 STATE_FILE = "state.json"
 INDEX_FILE = "index.json"
-SLOTS = ("last", "best_elbo", "best_lpips")
+SLOTS = ("last", "best_elbo", "best_lpips", "good")
 
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, incomplete, corrupt or of an unknown format."""
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (disk full, read-only folder); nothing was committed."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "cannot write the checkpoint"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -130,9 +141,18 @@ def flatten_state(obj: Any) -> tuple[Any, dict[str, torch.Tensor]]:
 
 
 def unflatten_state(structure: Any, tensors: dict[str, torch.Tensor]) -> Any:
-    """Inverse of `flatten_state`."""
+    """Inverse of `flatten_state`; CheckpointError when the structure is malformed."""
+    try:
+        return _unflatten(structure, tensors)
+    except (TypeError, ValueError, KeyError) as e:
+        if isinstance(e, CheckpointError):
+            raise
+        raise CheckpointError(f"malformed optimizer structure in state.json ({e})") from None
+
+
+def _unflatten(structure: Any, tensors: dict[str, torch.Tensor]) -> Any:
     if isinstance(structure, list):
-        return [unflatten_state(v, tensors) for v in structure]
+        return [_unflatten(v, tensors) for v in structure]
     if isinstance(structure, dict):
         if "__tensor__" in structure:
             name = structure["__tensor__"]
@@ -140,11 +160,11 @@ def unflatten_state(structure: Any, tensors: dict[str, torch.Tensor]) -> Any:
                 raise CheckpointError(f"optimizer state refers to a missing tensor {name!r}")
             return tensors[name]
         if "__tuple__" in structure:
-            return tuple(unflatten_state(v, tensors) for v in structure["__tuple__"])
+            return tuple(_unflatten(v, tensors) for v in structure["__tuple__"])
         if "__items__" in structure:
-            return {unflatten_state(k, tensors): unflatten_state(v, tensors)
+            return {_unflatten(k, tensors): _unflatten(v, tensors)
                     for k, v in structure["__items__"]}
-        return {k: unflatten_state(v, tensors) for k, v in structure.items()}
+        return {k: _unflatten(v, tensors) for k, v in structure.items()}
     return structure
 
 
@@ -227,11 +247,15 @@ def write_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor],
         if key not in meta:
             raise CheckpointError(f"checkpoint meta lacks {key!r}")
     tmp = path.parent / f".tmp-{path.name}-{secrets.token_hex(4)}"
-    tmp.mkdir(parents=True)
     try:
-        save_file(_cpu_state(model_state), str(tmp / MODEL_FILE), metadata={"format": "pt"})
+        tmp.mkdir(parents=True)
+    except OSError as e:
+        raise CheckpointWriteError(f"cannot write the checkpoint {path} "
+                                   f"({os_error_message(e)})") from None
+    try:
+        _save_tensors(_cpu_state(model_state), tmp / MODEL_FILE, path)
         structure, tensors = flatten_state(optim_state) if optim_state is not None else (None, {})
-        save_file(tensors, str(tmp / OPTIM_FILE), metadata={"format": "pt"})
+        _save_tensors(tensors, tmp / OPTIM_FILE, path)
         files = {}
         for name in (MODEL_FILE, OPTIM_FILE):
             _fsync_file(tmp / name)
@@ -244,10 +268,26 @@ def write_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor],
             os.fsync(f.fileno())
         fsync_dir(tmp)
         _publish(tmp, path)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, CheckpointWriteError):
+            raise
+        raise CheckpointWriteError(f"cannot write the checkpoint {path} "
+                                   f"({os_error_message(e)})") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return path
+
+
+def _save_tensors(tensors: dict[str, torch.Tensor], file: Path, final: Path) -> None:
+    """safetensors' save_file, with its I/O errors (raised as its own type) as OSError."""
+    try:
+        save_file(tensors, str(file), metadata={"format": "pt"})
+    except OSError:
+        raise
+    except Exception as e:  # SafetensorError wraps the operating system's error
+        raise CheckpointWriteError(f"cannot write the checkpoint {final} ({e})") from None
 
 
 def _publish(tmp: Path, final: Path) -> None:
@@ -263,29 +303,56 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
     state_path = path / STATE_FILE
     if not state_path.is_file():
         raise CheckpointError(f"{path} is not a checkpoint folder (no {STATE_FILE})")
-    try:
-        state = json.loads(state_path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{state_path}: unreadable ({e})") from e
-    if state.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: checkpoint format {state.get('format')!r}, "
-                              f"this lpwm reads format {FORMAT}")
+    state = read_state(state_path)
+    where = str(state_path)
     names = [MODEL_FILE] + ([OPTIM_FILE] if load_optimizer else [])
     for name in names:
         f = path / name
         if not f.is_file():
             raise CheckpointError(f"{path}: {name} is missing")
-        if verify and _sha256(f) != state["files"][name]["sha256"]:
+        if verify and _sha256(f) != get_field(state, ("files", name, "sha256"), str, where,
+                                              CheckpointError):
             raise CheckpointError(f"{f}: SHA-256 does not match state.json (corrupt file)")
     device = str(map_location)
-    model_state = load_file(str(path / MODEL_FILE), device=device)
+    model_state = load_safetensors(path / MODEL_FILE, device, CheckpointError)
     optim_state = None
     if load_optimizer and state.get("optim_structure") is not None:
         optim_state = unflatten_state(state["optim_structure"],
-                                      load_file(str(path / OPTIM_FILE), device=device))
+                                      load_safetensors(path / OPTIM_FILE, device, CheckpointError))
     meta = {k: v for k, v in state.items() if k not in ("optim_structure",)}
-    return Checkpoint(path=path, step=int(state["step"]), config=state["config"],
+    return Checkpoint(path=path, step=state["step"], config=state["config"],
                       model_state=model_state, optim_state=optim_state, meta=meta)
+
+
+def read_state(state_path: Path) -> dict[str, Any]:
+    """A checkpoint's state.json with the fields every reader uses checked: format, step (an
+    integer >= 0), config (an object), files (an object). CheckpointError naming the file and the
+    field otherwise. The fields a resume needs are checked by `resume_fields`."""
+    state = read_json_file(state_path, CheckpointError)
+    where = str(state_path)
+    if state.get("format") != FORMAT:
+        raise CheckpointError(f"{state_path.parent}: checkpoint format {state.get('format')!r}, "
+                              f"this lpwm reads format {FORMAT}")
+    if get_field(state, "step", int, where, CheckpointError) < 0:
+        raise CheckpointError(f"{where}: field 'step': expected an integer >= 0, got {state['step']}")
+    get_field(state, "config", dict, where, CheckpointError)
+    get_field(state, "files", dict, where, CheckpointError)
+    return state
+
+
+def resume_fields(ckpt: "Checkpoint") -> tuple[dict[str, Any], int, list, float]:
+    """(data position, world size, RNG states, elapsed seconds) of a checkpoint's state.json,
+    checked; CheckpointError naming the file and the field otherwise."""
+    where = str(ckpt.path / STATE_FILE)
+    data = get_field(ckpt.meta, "data", dict, where, CheckpointError)
+    for key in ("epoch", "index"):
+        get_field(data, key, int, f"{where}: data", CheckpointError)
+    world = get_field(ckpt.meta, "world_size", int, where, CheckpointError, default=1)
+    rngs = get_field(ckpt.meta, "rng", list, where, CheckpointError, default=[])
+    if not all(isinstance(r, dict) for r in rngs):
+        raise CheckpointError(f"{where}: field 'rng': expected a list of objects")
+    elapsed = get_field(ckpt.meta, "elapsed_s", float, where, CheckpointError, default=0.0)
+    return data, world, rngs, float(elapsed)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -295,11 +362,16 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
 class CheckpointManager:
     """The `checkpoints/` folder of a run: saves new checkpoints and keeps last / best ones.
 
-    Only one process (global rank 0) may save.
+    Slots of the index: `last` (the newest checkpoint), `best_elbo` and `best_lpips` (the lowest
+    validation loss and LPIPS) and `good` (the newest checkpoint whose weights were finite and
+    sane when it was written: see `Trainer`). Every "dir" of the index must name a folder inside
+    `checkpoints/`. When index.json is lost, `index()` rebuilds it from the checkpoint folders
+    (`rebuilt` is then True; the next save writes it). Only one process (global rank 0) may save.
     """
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
+        self.rebuilt = False
 
     @property
     def index_path(self) -> Path:
@@ -308,12 +380,53 @@ class CheckpointManager:
     def index(self) -> dict[str, Any]:
         """{"last": {"dir", "step"}, "best_elbo": {"dir", "step", "value"}, ...} (slots present)."""
         if not self.index_path.is_file():
+            return self._rebuilt_index()
+        index = read_json_file(self.index_path, CheckpointError)
+        out = {}
+        where = str(self.index_path)
+        for slot in SLOTS:
+            if slot not in index:
+                continue
+            entry = get_field(index, slot, dict, where, CheckpointError)
+            path_inside(self.root, entry.get("dir"), f"{where}: {slot}.dir", CheckpointError)
+            if "/" in entry["dir"].strip("/") or "\\" in entry["dir"]:
+                raise CheckpointError(f"{where}: {slot}.dir: {entry['dir']!r} is not a checkpoint "
+                                      "folder name (one folder inside checkpoints/)")
+            get_field(entry, "step", int, f"{where}: {slot}", CheckpointError)
+            if slot.startswith("best_"):
+                get_field(entry, "value", float, f"{where}: {slot}", CheckpointError)
+            out[slot] = entry
+        return out
+
+    def _rebuilt_index(self) -> dict[str, Any]:
+        """The index that the checkpoint folders imply (empty when there are none): the newest
+        complete folder is `last`, the best metrics recorded in the folders are best_*. Folders
+        whose state.json cannot be read are left out."""
+        found = []
+        for child in sorted(self.root.glob("step_*")) if self.root.is_dir() else []:
+            try:
+                state = read_state(child / STATE_FILE)
+            except CheckpointError:
+                continue
+            if all((child / name).is_file() for name in (MODEL_FILE, OPTIM_FILE)):
+                found.append((state["step"], child.name, state.get("metrics") or {},
+                              state.get("health") or {}))
+        if not found:
             return {}
-        try:
-            index = json.loads(self.index_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise CheckpointError(f"{self.index_path}: unreadable ({e})") from e
-        return {k: v for k, v in index.items() if k in SLOTS}
+        self.rebuilt = True
+        found.sort()
+        step, name, _, _ = found[-1]
+        index: dict[str, Any] = {"last": {"dir": name, "step": step}}
+        good = [f for f in found if f[3].get("good", True) is True]
+        if good:
+            index["good"] = {"dir": good[-1][1], "step": good[-1][0]}
+        for slot, key in (("best_elbo", "val_loss"), ("best_lpips", "lpips")):
+            scored = [(m[key], st, n) for st, n, m, _ in found
+                      if isinstance(m.get(key), (int, float)) and math.isfinite(m[key])]
+            if scored:
+                value, st, n = min(scored)
+                index[slot] = {"dir": n, "step": st, "value": float(value)}
+        return index
 
     def path(self, which: str = "last") -> Path | None:
         """The folder in slot `which`, or None if the run has none there."""
@@ -332,21 +445,61 @@ class CheckpointManager:
 
     def save(self, step: int, model_state: dict[str, torch.Tensor],
              optim_state: dict[str, Any] | None, meta: dict[str, Any],
-             val_loss: float | None = None, lpips: float | None = None) -> Path:
-        """Write a checkpoint for `step`, make it `last` (and best_* when it improves), commit
-        the index, then remove folders that no slot names any more."""
-        self.root.mkdir(parents=True, exist_ok=True)
+             val_loss: float | None = None, lpips: float | None = None,
+             good: bool = True) -> Path:
+        """Write a checkpoint for `step`, make it `last` (and best_* when it improves, and `good`
+        when `good`), commit the index, then remove folders that no slot names any more."""
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise CheckpointWriteError(f"cannot write checkpoints in {self.root} "
+                                       f"({os_error_message(e)})") from None
         name = f"step_{step:08d}-{secrets.token_hex(3)}"
         meta = dict(meta, step=step, metrics={"val_loss": val_loss, "lpips": lpips})
         path = write_checkpoint(self.root / name, model_state, optim_state, meta)
         index = self.index()
         index["last"] = {"dir": name, "step": step}
+        if good:
+            index["good"] = {"dir": name, "step": step}
         for slot, value in (("best_elbo", val_loss), ("best_lpips", lpips)):
             if value is not None and (slot not in index or value < index[slot]["value"]):
                 index[slot] = {"dir": name, "step": step, "value": float(value)}
-        atomic_write_json(self.index_path, dict(index, format=FORMAT))
+        self._commit(index, path)
         self.cleanup()
         return path
+
+    def _commit(self, index: dict[str, Any], written: Path | None = None) -> None:
+        try:
+            atomic_write_json(self.index_path, dict(index, format=FORMAT))
+        except OSError as e:
+            if written is not None:
+                shutil.rmtree(written, ignore_errors=True)  # not committed: the old index holds
+            raise CheckpointWriteError(f"cannot write {self.index_path} "
+                                       f"({os_error_message(e)})") from None
+        self.rebuilt = False
+
+    def fall_back_to_good(self) -> dict[str, Any] | None:
+        """Make the `good` checkpoint `last` again (after training diverged), so that a resume
+        starts from it; without a good checkpoint, drop `last`. Returns the new `last` entry."""
+        index = self.index()
+        last = index.get("last")
+        if last is None or last == index.get("good"):
+            return last
+        if "good" in index:
+            index["last"] = dict(index["good"])
+        elif self._judged_good(last):  # written before checkpoints were judged: keep it
+            return last
+        else:
+            index.pop("last")
+        self._commit(index)
+        return index.get("last")
+
+    def _judged_good(self, entry: dict[str, Any]) -> bool:
+        try:
+            health = read_state(self.root / entry["dir"] / STATE_FILE).get("health")
+        except CheckpointError:
+            return True
+        return not (isinstance(health, dict) and health.get("good") is False)
 
     def cleanup(self) -> None:
         """Remove temporary folders and checkpoint folders that no slot of the index names."""
@@ -366,8 +519,9 @@ def find_checkpoint(path: str | Path, which: str = "last") -> Path:
     if (path / STATE_FILE).is_file():
         return path
     for root in (path / "checkpoints", path):
-        if (root / INDEX_FILE).is_file():
-            found = CheckpointManager(root).path(which)
+        manager = CheckpointManager(root)
+        if manager.index_path.is_file() or any(root.glob("step_*")):
+            found = manager.path(which)
             if found is None:
                 raise CheckpointError(f"{path}: the run has no {which!r} checkpoint")
             return found
@@ -381,10 +535,7 @@ def load_weights(path: str | Path, which: str = "last") -> dict[str, torch.Tenso
     if path.suffix == ".safetensors":
         if not path.is_file():
             raise CheckpointError(f"{path}: no such weights file")
-        try:
-            return load_file(str(path), device="cpu")
-        except Exception as e:  # safetensors raises its own error types
-            raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from e
+        return load_safetensors(path, "cpu", CheckpointError)
     if not path.exists():
         raise CheckpointError(f"{path}: no such run folder, checkpoint folder or .safetensors file")
     return read_checkpoint(find_checkpoint(path, which), load_optimizer=False).model_state
@@ -399,7 +550,10 @@ def load_model(path: str | Path, which: str = "last", device: str | torch.device
     from lpwm.world_model import build_model
 
     ckpt = read_checkpoint(find_checkpoint(path, which), map_location=device, load_optimizer=False)
-    cfg = LpwmConfig.from_dict(ckpt.config)
+    try:
+        cfg = LpwmConfig.from_dict(ckpt.config)
+    except ValueError as e:  # ConfigError
+        raise CheckpointError(f"{ckpt.path / STATE_FILE}: config: {e}") from None
     model = build_model(cfg.model)
     model.load_state_dict(ckpt.model_state)
     return model.to(device).eval(), cfg

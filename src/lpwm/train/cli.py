@@ -1,16 +1,18 @@
 """`lpwm train`: start a run from a preset or a JSON config, or resume one.
 
     lpwm train --preset tiny --data data/balls --out runs/tiny --steps 2000 --set train.lr=5e-4
-    lpwm train --resume runs/tiny --steps 4000
+    lpwm train --resume runs/tiny --steps 4000 --lr 2e-4
     torchrun --nproc_per_node 4 -m lpwm.cli train --preset obj3d128 --data ... --out ...
 
 Exit codes: 0 trained (or stopped by the time limit / SIGTERM after a checkpoint), 2 bad
-arguments, 3 a non-finite loss stopped the run.
+arguments, a busy run folder (another process writes it) or an output that cannot be written,
+3 a non-finite loss stopped the run.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,6 +25,7 @@ EXAMPLES = """examples:
       --set train.lr=5e-4 --set data.batch_size=16
   lpwm train --config my.json --data data/balls --out runs/mine
   lpwm train --resume runs/tiny --steps 4000
+  lpwm train --resume runs/tiny --lr 1e-4        # continue with a lower learning rate
   torchrun --nproc_per_node 2 -m lpwm.cli train --preset tiny --data data/balls --out runs/ddp
 """
 
@@ -47,6 +50,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="continue this run from its last checkpoint, exactly")
     p.add_argument("--steps", type=int, metavar="N",
                    help="total optimizer steps (sets train.steps; with --resume, the new total)")
+    p.add_argument("--lr", type=float, metavar="RATE",
+                   help="learning rate (sets train.lr; with --resume, replaces the saved "
+                        "optimizer's rate and is recorded in config.json)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a config value, e.g. train.bf16=true "
                                              "(repeatable)")
@@ -99,12 +105,15 @@ def build_config(preset: str | None, config: Path | None, data: Path | None,
 def _check_args(args: argparse.Namespace) -> None:
     if args.steps is not None and args.steps <= 0:
         raise UsageError(f"--steps {args.steps}: must be > 0")
+    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
+        raise UsageError(f"--lr {args.lr}: must be a finite number > 0")
     if args.resume is not None:
         extra = [f"--{n}" for n in ("preset", "config", "out") if getattr(args, n) is not None]
         extra += ["--set"] * bool(args.overrides) + ["--overwrite"] * args.overwrite
         if extra:
             raise UsageError(f"--resume continues a run with its saved config; it cannot be "
-                             f"combined with {', '.join(extra)} (only --steps and --data)")
+                             f"combined with {', '.join(extra)} (only --steps, --data and "
+                             "--lr, the learning rate)")
         if not args.resume.is_dir():
             raise UsageError(f"--resume {args.resume}: no such run folder")
     elif args.out is None:
@@ -116,6 +125,7 @@ def _check_args(args: argparse.Namespace) -> None:
 def _resume_position(run: Path, steps: int | None) -> tuple[int, int]:
     """(step of the last checkpoint, target steps) of a run folder."""
     from lpwm.train.checkpoint import CheckpointError, CheckpointManager
+    from lpwm.train.rundir import no_checkpoint_message
 
     if not (run / "config.json").is_file():
         raise UsageError(f"--resume {run}: not a run folder (no config.json)")
@@ -124,7 +134,7 @@ def _resume_position(run: Path, steps: int | None) -> tuple[int, int]:
     except CheckpointError as e:
         raise UsageError(f"--resume {run}: {e}") from e
     if last is None:
-        raise UsageError(f"--resume {run}: the run has no checkpoint yet")
+        raise UsageError(f"--resume {run}: {no_checkpoint_message(run)}")
     target = steps if steps is not None else LpwmConfig.from_json(run / "config.json").train.steps
     return int(last["step"]), target
 
@@ -138,6 +148,8 @@ def run_train(args: argparse.Namespace) -> int:
     options = {"progress": not args.no_progress, "deterministic": args.deterministic}
     if args.resume is None:
         cfg = build_config(args.preset, args.config, args.data, args.steps, args.overrides)
+        if args.lr is not None:
+            cfg.train.lr = args.lr
         if not cfg.data.path:
             raise UsageError("no data folder: give --data DIR (or data.path in the config)")
         if not Path(cfg.data.path).is_dir():
@@ -155,7 +167,8 @@ def run_train(args: argparse.Namespace) -> int:
             trainer = Trainer(cfg, args.out, overwrite=args.overwrite, **options)
         else:
             data = str(args.data) if args.data is not None else None
-            trainer = Trainer.resume(args.resume, steps=args.steps, data=data, **options)
+            trainer = Trainer.resume(args.resume, steps=args.steps, data=data, lr=args.lr,
+                                     **options)
         result = trainer.fit()
         together = True
     except NonFiniteLossError as e:  # decided on all-reduced flags, so raised by every process

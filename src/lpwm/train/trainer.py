@@ -42,29 +42,42 @@ from torch.utils.data.distributed import DistributedSampler
 from lpwm.config import ConfigError, LossConfig, LpwmConfig
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (CheckpointError, CheckpointManager, capture_rng,
-                                   load_weights, restore_rng)
+                                   load_weights, restore_rng, resume_fields)
 from lpwm.train.monitor import HealthWatch, RunMonitor, image_grid
 from lpwm.train.rundir import RunDirError, check_run_dir, write_run_dir
 from lpwm.train.stream import BatchStream
 
 _STOP_REASONS = {1: "time limit (train.max_minutes)", 2: "SIGTERM"}
 _NO_STEP = 2 ** 62
+# A checkpoint is "good" when its weights are finite and neither their RMS nor their largest
+# magnitude grew by more than these factors since the previous good checkpoint (or the start).
+_GOOD_RMS_GROWTH = 10.0
+_GOOD_MAX_GROWTH = 100.0
 
 
 class NonFiniteLossError(RuntimeError):
-    """The loss or one of its terms became NaN or infinite; training stopped at `step`."""
+    """The loss or one of its terms became NaN or infinite; training stopped at `step`, before
+    that step's backward pass. `checkpoint` is the last good checkpoint (now also `last`, so that
+    a resume starts from it); `set_aside` describes the newer checkpoints left out as diverged."""
 
     def __init__(self, step: int, terms: dict[str, float], checkpoint: Path | None,
-                 checkpoint_step: int | None):
+                 checkpoint_step: int | None, set_aside: str = "", run: Path | None = None):
         self.step, self.terms, self.checkpoint = step, terms, checkpoint
         bad = [k for k, v in terms.items() if not math.isfinite(v)]
         shown = ", ".join(f"{k}={v:.4g}" for k, v in terms.items()) or "no logs recorded"
-        where = (f"the last good checkpoint is {checkpoint} (step {checkpoint_step})"
-                 if checkpoint is not None else "no checkpoint had been written yet")
-        super().__init__(
-            f"non-finite loss at step {step}: non-finite terms: {', '.join(bad) or 'loss'}; "
-            f"all terms: {shown}. Training stopped; {where}. Lower train.lr or check the data, "
-            "then continue with `lpwm train --resume RUN`.")
+        run_text = str(run) if run is not None else "RUN"
+        if checkpoint is not None:
+            where = (f"the last good checkpoint is {checkpoint} (step {checkpoint_step}){set_aside}"
+                     f". Check the data or lower the learning rate, then continue from that "
+                     f"checkpoint with `lpwm train --resume {run_text} --lr NEW_LR` (the new "
+                     "rate replaces the saved optimizer's and is recorded in config.json)")
+        else:
+            where = (f"no good checkpoint had been written yet{set_aside}. Check the data or "
+                     f"lower train.lr, then start again with `lpwm train ... --out {run_text} "
+                     "--overwrite --set train.lr=NEW_LR`")
+        super().__init__(f"non-finite loss at step {step}: non-finite terms: "
+                         f"{', '.join(bad) or 'loss'}; all terms: {shown}. Training stopped; "
+                         f"{where}.")
 
 
 @dataclass
@@ -161,7 +174,18 @@ class Trainer:
         self.info, self.device = dist_utils.setup_distributed(tc.device)
         if deterministic:
             _make_deterministic()
-        check_run_dir(self.run_dir, self.info, resume, overwrite)
+        self._lock = check_run_dir(self.run_dir, self.info, resume, overwrite)
+        try:
+            self._build(model, train_data, val_data, collate_fn, resume, progress, tensorboard,
+                        find_unused_parameters, val_batches, sample_count)
+        except BaseException:
+            if self._lock is not None:
+                self._lock.abandon()  # a new folder that holds nothing yet is removed again
+            raise
+
+    def _build(self, model, train_data, val_data, collate_fn, resume, progress, tensorboard,
+               find_unused_parameters, val_batches, sample_count) -> None:
+        tc = self.cfg.train
         notes: list[str] = []
         self.ckpts = CheckpointManager(self.run_dir / "checkpoints")
         self.val_batches = val_batches
@@ -191,7 +215,13 @@ class Trainer:
 
         self.step = 0
         self._elapsed_before = 0.0
+        self._weights_ref = None
         rng = self._load_last(notes) if resume else None  # before DDP copies the weights
+        if self._weights_ref is None:
+            self._weights_ref = self._weights_health()
+        # On the CPU the loss is checked before each backward pass (a non-finite loss can crash
+        # it); reading a CPU scalar costs nothing, whereas on a GPU it would stall every step.
+        self._check_each_step = self.device.type == "cpu"
         notes = write_run_dir(self.run_dir, self.cfg, self.info, resume) + notes
 
         self._ddp: DistributedDataParallel | None = None
@@ -223,10 +253,12 @@ class Trainer:
 
     @classmethod
     def resume(cls, run_dir: str | Path, steps: int | None = None, data: str | None = None,
-               **kwargs: Any) -> "Trainer":
+               lr: float | None = None, **kwargs: Any) -> "Trainer":
         """A Trainer that continues RUN from its last checkpoint, exactly where it stopped.
 
-        steps: a new total number of optimizer steps; data: a new data.path (the data moved).
+        steps: a new total number of optimizer steps; data: a new data.path (the data moved);
+        lr: a new learning rate, set in the loaded optimizer and recorded in config.json (the
+        continuation is then exact up to the change of rate).
         """
         run_dir = Path(run_dir)
         config = run_dir / "config.json"
@@ -237,6 +269,10 @@ class Trainer:
             cfg.train.steps = steps
         if data is not None:
             cfg.data.path = str(data)
+        if lr is not None:
+            if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+                raise ConfigError(f"--lr {lr}: the learning rate must be a finite number > 0")
+            cfg.train.lr = float(lr)
         return cls(cfg, run_dir, resume=True, **kwargs)
 
     # ------------------------------------------------------------------------------ set-up
@@ -299,13 +335,24 @@ class Trainer:
         except RuntimeError as e:
             raise CheckpointError(f"{ckpt.path} does not fit the model built from the run's "
                                   f"config: {e}") from e
+        data, saved_world, rngs, self._elapsed_before = resume_fields(ckpt)
         if ckpt.optim_state is not None:
-            self.optimizer.load_state_dict(ckpt.optim_state)
+            try:
+                self.optimizer.load_state_dict(ckpt.optim_state)
+            except (ValueError, KeyError, TypeError, RuntimeError) as e:
+                raise CheckpointError(f"{ckpt.path}: the optimizer state does not fit the "
+                                      f"model built from the run's config ({e})") from None
+            self._apply_hyperparameters(notes)
         self.step = ckpt.step
-        self._elapsed_before = float(ckpt.meta.get("elapsed_s", 0.0))
-        data, saved_world = dict(ckpt.meta["data"]), ckpt.meta.get("world_size", 1)
-        rngs = ckpt.meta.get("rng") or []
+        health = ckpt.meta.get("health")
+        if isinstance(health, dict) and isinstance(health.get("ref"), dict):
+            self._weights_ref = {k: float(v) for k, v in health["ref"].items()
+                                if isinstance(v, (int, float))} or None
+        data = dict(data)
         notes.append(f"resumed from {ckpt.path.name} (step {ckpt.step})")
+        if self.ckpts.rebuilt:
+            notes.append(f"{self.ckpts.index_path} was missing; rebuilt from the checkpoint "
+                         "folders")
         if saved_world == self.info.world_size and len(rngs) == saved_world:
             self.stream.load_state_dict(data)
             return rngs[self.info.rank]
@@ -319,6 +366,66 @@ class Trainer:
         _seed_all(self.cfg.train.seed + 1 + self.info.rank + 7919 * ckpt.step)
         return None
 
+    def _apply_hyperparameters(self, notes: list[str]) -> None:
+        """Make the loaded optimizer use the config's Adam settings (the config, not the saved
+        state, is what the run folder records), noting each that the checkpoint had otherwise."""
+        tc = self.cfg.train
+        wanted = {"lr": tc.lr, "betas": tuple(tc.adam_betas), "eps": tc.adam_eps,
+                  "weight_decay": tc.weight_decay}
+        names = {"lr": "train.lr", "betas": "train.adam_betas", "eps": "train.adam_eps",
+                 "weight_decay": "train.weight_decay"}
+        for key, value in wanted.items():
+            saved = {tuple(g[key]) if key == "betas" else g[key] for g in self.optimizer.param_groups}
+            if saved != {value}:
+                was = ", ".join(str(list(v) if key == "betas" else v) for v in sorted(saved))
+                notes.append(f"{names[key]} is now {list(value) if key == 'betas' else value} "
+                             f"(the checkpoint's optimizer had {was})")
+            for group in self.optimizer.param_groups:
+                group[key] = value
+
+    def _weights_health(self) -> dict[str, float]:
+        """{"rms", "max_abs", "finite"} of the trainable parameters (one device read)."""
+        params = [p.detach() for p in self.model.parameters() if p.requires_grad]
+        if not params:
+            return {"rms": 0.0, "max_abs": 0.0, "finite": 1.0}
+        with torch.no_grad():
+            sq = torch.stack([p.float().pow(2).sum() for p in params]).sum()
+            mx = torch.stack([p.float().abs().max() for p in params]).max()
+            n = sum(p.numel() for p in params)
+            sq, mx = torch.stack([sq, mx]).tolist()
+        finite = math.isfinite(sq) and math.isfinite(mx)
+        return {"rms": math.sqrt(sq / max(n, 1)) if finite else float("inf"),
+                "max_abs": mx if finite else float("inf"), "finite": float(finite)}
+
+    def _judge_checkpoint(self) -> tuple[bool, dict[str, Any]]:
+        """Whether the weights about to be saved are good (finite, no sudden growth; see
+        _GOOD_RMS_GROWTH), and the health record stored with the checkpoint."""
+        now, ref = self._weights_health(), self._weights_ref or {}
+        good = bool(now["finite"]) and (
+            now["rms"] <= _GOOD_RMS_GROWTH * max(ref.get("rms", 0.0), 1e-3)
+            and now["max_abs"] <= _GOOD_MAX_GROWTH * max(ref.get("max_abs", 0.0), 1.0))
+        if good:
+            self._weights_ref = now
+        return good, {"good": good, "weights": now, "ref": dict(self._weights_ref or {})}
+
+    def _stop_before_backward(self, loss: torch.Tensor, logs: dict[str, Any]) -> None:
+        """Called with a micro-batch's loss before its backward pass (CPU): all processes agree
+        whether any loss is non-finite, and if so training stops here, at this step."""
+        bad = torch.tensor([0.0 if bool(torch.isfinite(loss.detach())) else 1.0])
+        if self.info.distributed:
+            bad = dist_utils.all_reduce_max(bad.to(self.device))
+        if float(bad[0]) == 0.0:
+            return
+        step = self.step + 1
+        self._unchecked.append((step, loss.detach().float()))
+        self._recent_logs[step] = logs
+        self._fail(step)
+
+    def close(self) -> None:
+        """Release the run folder's lock (after `fit`, which does it itself, or instead of it)."""
+        if self._lock is not None:
+            self._lock.release()
+
     # ------------------------------------------------------------------------------ the loop
 
     def fit(self) -> TrainResult:
@@ -328,6 +435,8 @@ class Trainer:
         self._t_log, self._step_log = t_start, self.step
         self.monitor.time_limit(t_start, 60.0 * tc.max_minutes)
         reason = "done"
+        if self._lock is not None and not self._lock.held:
+            self._lock.acquire()  # a second fit() of this trainer: the run is written again
         old_handler = self._install_sigterm()
         try:
             if self.step == 0 and self.info.is_main and self._sample_batch is not None:
@@ -363,6 +472,7 @@ class Trainer:
             if old_handler is not None:
                 signal.signal(signal.SIGTERM, old_handler)
             self.monitor.close()
+            self.close()
         last = self.ckpts.path("last") if self.info.is_main else None
         return TrainResult(self.run_dir, self.step, reason, last, dict(self._last_log))
 
@@ -387,6 +497,8 @@ class Trainer:
                 if loss.dim() != 0:
                     raise ValueError(f"compute_loss returned a loss of shape "
                                      f"{tuple(loss.shape)}; expected a scalar")
+                if self._check_each_step:
+                    self._stop_before_backward(loss, logs)
                 (loss / accum).backward()
             losses.append(loss.detach().float())
             for k, v in logs.items():
@@ -451,9 +563,22 @@ class Trainer:
         losses = dict(self._unchecked)
         if step in losses:
             terms = {"loss": _as_float(losses[step]), **terms}
-        last = self.ckpts.index().get("last")
+        set_aside = ""
+        if self.info.is_main:
+            index = self.ckpts.index()
+            before = index.get("last")
+            good = self.ckpts.fall_back_to_good() if before is not None else None
+            if before is not None and good != before:
+                since = f"after step {good['step']}" if good else "so far"
+                set_aside = (f"; the checkpoints {since} hold diverged weights (sudden growth: "
+                             "see \"health\" in their state.json) and are no longer used")
+            last = good
+        else:
+            last = None
+        last, set_aside = dist_utils.broadcast_object((last, set_aside))  # every process fails here
         path = self.ckpts.root / last["dir"] if last else None
-        err = NonFiniteLossError(step, terms, path, last["step"] if last else None)
+        err = NonFiniteLossError(step, terms, path, last["step"] if last else None, set_aside,
+                                 self.run_dir)
         self.monitor.record("nonfinite", step, {"terms": terms, "message": str(err)})
         self.monitor.say(str(err))
         self.monitor.close()
@@ -528,12 +653,22 @@ class Trainer:
         rngs = dist_utils.all_gather_objects(capture_rng(self.device))
         if not self.info.is_main:
             return
+        good, health = self._judge_checkpoint()
         meta = {"config": self.cfg.to_dict(), "rng": rngs, "data": self.stream.state_dict(),
                 "world_size": self.info.world_size, "elapsed_s": self._elapsed_before + elapsed,
-                "torch": torch.__version__}
+                "torch": torch.__version__, "health": health}
         val = val or {}
         path = self.ckpts.save(self.step, self.model.state_dict(), self.optimizer.state_dict(),
-                               meta, val_loss=val.get("val_loss"), lpips=val.get("val_lpips"))
+                               meta, val_loss=val.get("val_loss"), lpips=val.get("val_lpips"),
+                               good=good)
+        if not good:
+            w = health["weights"]
+            msg = (f"checkpoint at step {self.step} is not kept as good: its weights "
+                   f"{'are not finite' if not w['finite'] else 'grew suddenly'} (RMS "
+                   f"{w['rms']:.3g}, largest {w['max_abs']:.3g}; the last good had RMS "
+                   f"{health['ref'].get('rms', float('nan')):.3g})")
+            self.monitor.say(msg)
+            self.monitor.record("note", self.step, {"message": msg})
         kept = {k: val[k] for k in ("val_loss", "val_lpips") if k in val}
         self.monitor.record("checkpoint", self.step, {"dir": path.name, **kept})
         self._save_samples()

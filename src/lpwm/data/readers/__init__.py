@@ -67,5 +67,24 @@ def convert(kind: str, src, out_dir, image_size=None, overwrite: bool = False, s
     if unknown:
         listed = ", ".join(f"{k}={v!r}" for k, v in allowed.items()) or "none"
         raise ValueError(f"{kind}: unknown option(s) {', '.join(unknown)}; options: {listed}")
+    options = {k: _typed_option(kind, k, v, allowed[k]) for k, v in options.items()}
     size = _entry(kind)[2] if image_size is None else int(image_size)
     return fn(src, out_dir, image_size=size, overwrite=overwrite, skip_bad=skip_bad, progress=progress, **options)
+
+
+def _typed_option(kind: str, key: str, value, default):
+    """`value` as the type of the option's default (text from the command line is converted);
+    ValueError naming the option when it is of another type."""
+    from lpwm.data.generators.common import check_options
+
+    value = check_options({key: value}, {key: default}, f"{kind}")[key]
+    if default is None or value is None:
+        return value
+    want = type(default)
+    ok = isinstance(value, want) and not (isinstance(value, bool) and want is not bool)
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        value, ok = float(value), True
+    if not ok:
+        raise ValueError(f"{kind}: option {key}={value!r}: expected {want.__name__} "
+                         f"(the default is {default!r})")
+    return value

@@ -9,6 +9,7 @@ import numpy as np
 from lpwm.data.build import BuildReport, build_dataset
 from lpwm.data.format import DataError, Episode, as_views, done_from_length
 from lpwm.data.images import load_images
+from lpwm.safety import load_torch_state_dict
 
 # the folder names published datasets use for each of our splits
 SPLIT_ALIASES = {"train": ("train",), "val": ("val", "valid", "validation"), "test": ("test",)}
@@ -94,14 +95,7 @@ def load_pt(path: Path) -> dict:
     """A torch-saved dict (the .pt metadata files of the preprocessed releases) as numpy values."""
     import torch
 
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise DataError(f"{path}: file is missing") from None
-    except Exception as e:
-        raise DataError(f"{path}: cannot read torch file ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
-    if not isinstance(obj, dict):
-        raise DataError(f"{path}: expected a dict, got {type(obj).__name__}")
+    obj = load_torch_state_dict(path, "metadata", DataError)
     return {k: (v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v) for k, v in obj.items()}
 
 

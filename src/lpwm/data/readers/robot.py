@@ -9,7 +9,9 @@ Layouts assumed (read from the reference loaders; datasets.md does not spell the
   ep_len = 70 frames are excluded (reported; the reference skipped them), longer ones are cut.
 - BAIR 128 (the reference's "bair_256_ours" release): ``root/{train,val,test}/<int>/<t>.png`` with
   actions.pkl, dones.pkl, rewards.pkl (pickled sequences) beside the frames. done = the pickled
-  dones made cumulative; rewards go to the episode meta.
+  dones made cumulative; rewards go to the episode meta. The pickles are read with an unpickler
+  that builds numpy arrays and plain lists only (a pickle that calls anything else is refused,
+  never run); actions.npy, dones.npy, rewards.npy beside them are preferred when present.
 - BAIR 64: ``root/{train,test}/traj_<a>_to_<b>/<int>/<t>.png`` with endeffector_positions.csv
   (one row per frame). The reference returned those positions in the action slot; they are
   stored here as ground-truth states [T, 1, D]. Its val split is test.
@@ -28,13 +30,13 @@ side + centre crop, bilinear (PandaPush: torchvision Resize + CenterCrop in the 
 """
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import numpy as np
 
 from lpwm.data.build import BuildReport
 from lpwm.data.format import DataError, Episode, as_views
+from lpwm.safety import restricted_unpickle
 from lpwm.data.readers.common import cumulative_done, episode_dirs, frames_of, load_pt, pt_field, require_dir, \
     run, sorted_files, split_dirs, stack_field
 
@@ -76,12 +78,34 @@ def convert_sketchy(root, out_dir, image_size=128, overwrite=False, skip_bad=Fal
                {"image_size": image_size, "ep_len": ep_len})
 
 
-def _load_pickle(path: Path):
+_PICKLE_HINT = ("if you trust the file, convert it once to .npy (numpy.save(\"{npy}\", "
+                "numpy.asarray(obj)) of the unpickled object) and place it beside the frames: "
+                "the reader prefers {npy} to {pkl}")
+
+
+def _side_array(d: Path, stem: str):
+    """The per-episode sequence `stem` of a BAIR episode folder: <stem>.npy (read without
+    pickles) or, failing that, <stem>.pkl read with an unpickler that builds numpy arrays and
+    plain lists only (anything else in the pickle is refused, not run). Returns (array, the file
+    read), or (None, None) when neither exists."""
+    npy, pkl = d / f"{stem}.npy", d / f"{stem}.pkl"
+    if npy.is_file():
+        try:
+            return np.load(npy, allow_pickle=False), npy
+        except (OSError, ValueError) as e:
+            raise DataError(f"{npy}: cannot read a .npy array ({e})") from None
+    if not pkl.is_file():
+        return None, None
     try:
-        with open(path, "rb") as f:
-            return pickle.load(f)  # the release's own format; only open files you trust
-    except Exception as e:
-        raise DataError(f"{path}: cannot read pickle ({type(e).__name__}: {e})") from None
+        data = pkl.read_bytes()
+    except OSError as e:
+        raise DataError(f"{pkl}: cannot read ({e})") from None
+    hint = _PICKLE_HINT.format(npy=npy.name, pkl=pkl.name)
+    obj = restricted_unpickle(data, str(pkl), hint=hint, error=DataError)
+    try:
+        return np.asarray(obj, dtype=float if stem != "dones" else None), pkl
+    except (TypeError, ValueError) as e:
+        raise DataError(f"{pkl}: expected a sequence of numbers or arrays ({e})") from None
 
 
 def _per_frame(x, T: int, path: Path, fill=0.0) -> np.ndarray:
@@ -103,13 +127,14 @@ def convert_bair(root, out_dir, image_size=128, overwrite=False, skip_bad=False,
         frames = frames_of(sorted_files(d, "*.png", lambda p: int(p.stem)), image_size, "none", "bicubic", d)
         T = len(frames)
         ep = Episode(frames=frames, meta={"name": d.name, "source": str(d)})
-        if (d / "actions.pkl").exists():
-            a = _per_frame(_load_pickle(d / "actions.pkl"), T, d / "actions.pkl").astype(np.float32)
-            ep.actions = a.reshape(T, -1)
-        if (d / "dones.pkl").exists():
-            ep.done = cumulative_done(_per_frame(_load_pickle(d / "dones.pkl"), T, d / "dones.pkl", fill=True))
-        if (d / "rewards.pkl").exists():
-            ep.meta["rewards"] = np.asarray(_load_pickle(d / "rewards.pkl"), dtype=float).reshape(-1).tolist()
+        (actions, a_file), (dones, d_file), (rewards, _) = (
+            _side_array(d, s) for s in ("actions", "dones", "rewards"))
+        if actions is not None:
+            ep.actions = _per_frame(actions, T, a_file).astype(np.float32).reshape(T, -1)
+        if dones is not None:
+            ep.done = cumulative_done(_per_frame(dones, T, d_file, fill=True))
+        if rewards is not None:
+            ep.meta["rewards"] = rewards.reshape(-1).tolist()
         return ep
 
     plan = {s: [(f"{s}/{d.name}", str(d), (lambda d=d: make(d))) for d in episode_dirs(f, int, rep)]
