@@ -287,8 +287,10 @@ def test_latent_action_pair_count(dataset):
 
 def test_policy_store_is_content_addressed_and_verified(tmp_path):
     a = {"w": torch.ones(3)}
-    save_policy(tmp_path, "gcbc", {"gcbc": a}, {"note": 1})
-    save_policy(tmp_path, "gcbc", {"gcbc": {"w": torch.zeros(3)}}, {"note": 2})
+    fields = {"gcbc": {}, "image_size": 8, "n_views": 1, "action_dim": 2, "train": {},
+              "optim": {"loss": "mse"}}  # what the readers of a gcbc policy use
+    save_policy(tmp_path, "gcbc", {"gcbc": a}, {"note": 1, **fields})
+    save_policy(tmp_path, "gcbc", {"gcbc": {"w": torch.zeros(3)}}, {"note": 2, **fields})
     assert len(list(tmp_path.glob("*.safetensors"))) == 1  # the old weights were removed
     meta, w = load_policy(tmp_path, kind="gcbc")
     assert meta["note"] == 2 and torch.equal(w["gcbc"]["w"], torch.zeros(3))

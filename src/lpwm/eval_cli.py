@@ -17,7 +17,11 @@ import sys
 import textwrap
 from pathlib import Path
 
+from lpwm.safety import check_writable
+
 CKPT_HELP = "a run folder (its checkpoint chosen by --which) or a checkpoint folder"
+MAX_FRAMES = 1000  # `lpwm generate` refuses longer videos without --force
+MAX_VIDEO_GIB = 2
 
 
 def wrap(text: str) -> str:
@@ -89,6 +93,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fps", type=float, default=8.0, help="frames per second (default 8)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampled rollouts")
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="output video (.mp4 or .gif)")
+    p.add_argument("--force", action="store_true",
+                   help=f"generate more than {MAX_FRAMES} frames or a video of more than "
+                        f"{MAX_VIDEO_GIB} GiB in memory (refused otherwise)")
     p.set_defaults(func=run_generate)
 
     p = subparsers.add_parser(
@@ -141,8 +148,11 @@ def run_eval(args: argparse.Namespace) -> int:
                             samples=args.samples, batch_size=args.batch_size,
                             lpips=not args.no_lpips, lpips_trunk=args.lpips_trunk, seed=args.seed,
                             max_episodes=args.max_episodes)
-    if args.cond < 1 or args.pred < 1:
-        settings.check(10 ** 9)  # the message, before the checkpoint is read
+    for flag, value in (("--cond", args.cond), ("--pred", args.pred)):
+        if value < 1:  # said before the checkpoint is read
+            raise ValueError(f"{flag} {value}: must be >= 1")
+    if args.out is not None:
+        check_writable(args.out, "--out")  # before the work, not after it
     device = resolve_device(args.device)
     model, _ = load_checkpoint_model(args.checkpoint, args.which, device)
     results = evaluate(model, args.data, settings, device=device, progress=not args.no_progress,
@@ -176,17 +186,27 @@ def _read_image(path: Path, size: int):
 
 
 def _read_actions(path: Path, action_dim: int, need: int):
-    """--actions FILE.npy -> float32 [N, A], N >= need (cond + horizon - 1 transitions)."""
+    """--actions FILE.npy -> float32 [N, A], N >= need (cond + horizon - 1 transitions), all
+    finite (a NaN action would roll out black frames)."""
     import numpy as np
 
     try:
-        acts = np.load(path)
+        acts = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
         raise ValueError(f"--actions {path}: cannot read a .npy array ({e})") from None
+    if not isinstance(acts, np.ndarray) or acts.dtype.kind not in "fiu":
+        raise ValueError(f"--actions {path}: expected a numeric array, got "
+                         f"{getattr(acts, 'dtype', type(acts).__name__)}")
     if acts.ndim != 2 or acts.shape[1] != action_dim or acts.shape[0] < need:
         raise ValueError(f"--actions {path}: expected an array [>= {need}, {action_dim}] "
                          f"(cond + horizon - 1 actions), got {list(acts.shape)}")
-    return acts.astype(np.float32)
+    acts = acts.astype(np.float32)
+    bad = np.argwhere(~np.isfinite(acts))
+    if len(bad):
+        row, col = bad[0]
+        raise ValueError(f"--actions {path}: {len(bad)} non-finite value(s) (NaN or inf), the "
+                         f"first at row {row}, column {col}; actions must be finite numbers")
+    return acts
 
 
 def _generation_inputs(args, model, cfg, device):
@@ -252,6 +272,10 @@ def run_generate(args: argparse.Namespace) -> int:
                          "rollouts (the policy means); add --sample")
     if args.image is not None and args.data is not None:
         raise ValueError("give either --data (an episode) or --image, not both")
+    if args.horizon > MAX_FRAMES and not args.force:
+        raise ValueError(f"--horizon {args.horizon}: more than {MAX_FRAMES} frames; pass --force "
+                         "to generate them anyway (memory and time grow with the horizon)")
+    check_writable(args.out, "--out")  # before the work, not after it
     device = resolve_device(args.device)
     model, cfg = load_checkpoint_model(args.checkpoint, args.which, device)
     if not cfg.model.is_dynamic:
@@ -260,17 +284,33 @@ def run_generate(args: argparse.Namespace) -> int:
     T = cfg.model.world.horizon
     if not 1 <= args.cond <= T + 1:
         raise ValueError(f"--cond {args.cond}: must be in [1, T+1] = [1, {T + 1}] for this model")
+    _check_video_size(args, cfg)
     inp, have_gt = _generation_inputs(args, model, cfg, device)
     if inp.actions is not None and inp.actions.shape[1] < args.cond + args.horizon - 1:
         print(f"note: the episode has {inp.actions.shape[1]} actions; the last one is repeated for "
               f"the remaining {args.cond + args.horizon - 1 - inp.actions.shape[1]} steps", file=sys.stderr)
+    n = args.cond + args.horizon
+    print(f"generating {n} frames ...", file=sys.stderr)
     video = rollout_video(model, inp, args.cond, args.horizon, have_gt=have_gt, sample=args.sample,
-                          samples=args.samples, overlay=args.overlay, seed=args.seed)
+                          samples=args.samples, overlay=args.overlay, seed=args.seed,
+                          progress=n > 100)
     for note in video.notes:
         print(f"note: {note}", file=sys.stderr)
     write_video(args.out, video.frames, args.fps)
     print(f"wrote {args.out}: {len(video.frames)} frames, panels: {', '.join(video.titles)}")
     return 0
+
+
+def _check_video_size(args, cfg) -> None:
+    """Refuse, before the rollout, a video whose frames would not fit the stated budget."""
+    from lpwm.eval.generate import video_bytes
+    from lpwm.safety import check_budget
+
+    panels = 2 + (args.samples if args.sample else 1)  # ground truth, latent actions, policy
+    size = cfg.model.particles.image_size
+    need = video_bytes(args.cond + args.horizon, panels, size)
+    check_budget(f"a video of {args.cond + args.horizon} frames of {panels} panels", need,
+                 MAX_VIDEO_GIB * 2 ** 30, args.force)
 
 
 # ------------------------------------------------------------------------------- viz, report
@@ -313,6 +353,7 @@ def run_viz(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--data {args.data}: no such folder")
     if args.topk < 1 or not 0 <= args.iou <= 1:
         raise ValueError("--topk must be >= 1 and --iou in [0, 1]")
+    check_writable(args.out, "--out")  # before the work, not after it
     device = resolve_device(args.device)
     model, cfg = load_checkpoint_model(args.checkpoint, args.which, device)
     x = viz_frames(args.data, args.split, cfg, args.episode, args.count).to(device)

@@ -50,6 +50,7 @@ def cmd_make(args) -> int:
     from lpwm.data.generators import get
     from lpwm.data.generators.common import parse_split
 
+    _check_make_size(args)
     gen = get(args.name)
     rep = gen(args.out, args.episodes, args.frames, image_size=args.size, seed=args.seed,
               split_fracs=parse_split(args.split), overwrite=args.overwrite, **_parse_opts(args.opt))
@@ -59,6 +60,25 @@ def cmd_make(args) -> int:
     print(f"wrote {args.out}: {splits} episodes, {rep.get('frames')} frames"
           + (f" ({fps:.0f} frames/s)" if fps else ""))
     return 0
+
+
+MAX_EPISODE_GIB = 1  # `lpwm data make` refuses larger episodes (in memory) without --force
+MAX_DATASET_GIB = 50  # and larger datasets (uncompressed frames)
+
+
+def _check_make_size(args) -> None:
+    """Positive sizes, and an estimate of the memory and disk a generated dataset needs, refused
+    past the limits above unless --force (checked before anything is allocated or written)."""
+    from lpwm.safety import check_budget
+
+    for flag, value in (("--episodes", args.episodes), ("--frames", args.frames), ("--size", args.size)):
+        if value < 1:
+            raise ValueError(f"{flag} {value}: must be >= 1")
+    episode = args.frames * args.size * args.size * 3  # uint8 frames of one view
+    check_budget(f"one episode of {args.frames} frames of {args.size}x{args.size}", episode,
+                 MAX_EPISODE_GIB * 2 ** 30, args.force)
+    check_budget(f"{args.episodes} such episodes (uncompressed)", episode * args.episodes,
+                 MAX_DATASET_GIB * 2 ** 30, args.force)
 
 
 @_guard("import")
@@ -127,6 +147,9 @@ def register(subparsers) -> None:
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--split", default="0.8,0.1,0.1", help="train,val,test fractions (default 0.8,0.1,0.1)")
     m.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+    m.add_argument("--force", action="store_true",
+                   help=f"make episodes of more than {MAX_EPISODE_GIB} GiB or datasets of more than "
+                        f"{MAX_DATASET_GIB} GiB of frames (refused otherwise)")
     m.add_argument("--opt", action="append", metavar="KEY=VALUE", help="generator option (repeatable)")
     m.set_defaults(func=cmd_make)
 

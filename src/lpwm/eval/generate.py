@@ -18,6 +18,7 @@ keeps its colour while it moves.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -27,6 +28,7 @@ import torch
 
 from lpwm.eval.protocol import ModelInputs
 from lpwm.particles.model import gather_particles
+from lpwm.safety import OutputError, cleanup_on_error, os_error_message
 from lpwm.viz.draw import display_factor, draw_points, palette, text_strip, to_uint8, upscale
 
 GREEN, RED, GREY = (40, 190, 70), (220, 50, 50), (150, 150, 150)
@@ -109,17 +111,36 @@ def rollout_panels(model, inp: ModelInputs, cond: int, horizon: int, *, have_gt:
     return panels, notes
 
 
-def compose(panels: list, cond: int, overlay: bool = False, factor: Optional[int] = None,
-            n_particles: int = 64) -> np.ndarray:
-    """Panels -> uint8 video [N, H', W', 3]: titles on top, a frame counter at the bottom."""
-    n, _, h, w = panels[0].frames.shape
+TITLE_H = 16  # pixels of a panel's title and of the frame counter
+
+
+def _panel_size(h: int, w: int, factor: Optional[int] = None) -> tuple[int, int, int, int]:
+    """(upscale factor, border, panel height, panel width) of an h x w frame in a video."""
     f = factor or display_factor(max(h, w))
-    b = max(2, f)  # border width
-    ph, pw = h * f + 2 * b, w * f + 2 * b
+    b = max(2, f)
+    return f, b, h * f + 2 * b, w * f + 2 * b
+
+
+def video_bytes(frames: int, panels: int, size: int) -> int:
+    """About how much memory `rollout_video` needs for `frames` frames of `panels` panels of
+    size x size images: the composed uint8 video (held twice while it is stacked and written)
+    and the float32 panel frames."""
+    _, _, ph, pw = _panel_size(size, size)
+    composed = frames * (ph + 2 * TITLE_H) * panels * (pw + 2) * 3
+    return 2 * composed + panels * frames * 3 * size * size * 4
+
+
+def compose(panels: list, cond: int, overlay: bool = False, factor: Optional[int] = None,
+            n_particles: int = 64, progress: bool = False) -> np.ndarray:
+    """Panels -> uint8 video [N, H', W', 3]: titles on top, a frame counter at the bottom."""
+    from tqdm import tqdm
+
+    n, _, h, w = panels[0].frames.shape
+    f, b, ph, pw = _panel_size(h, w, factor)
     colors = palette(n_particles)
-    title_h = 16
+    title_h = TITLE_H
     out = []
-    for t in range(n):
+    for t in tqdm(range(n), desc="compose", unit="frame", disable=not progress):
         tiles = []
         for p in panels:
             img = upscale(to_uint8(p.frames[t]), f)
@@ -143,11 +164,12 @@ def compose(panels: list, cond: int, overlay: bool = False, factor: Optional[int
 
 def rollout_video(model, inp: ModelInputs, cond: int, horizon: int, *, have_gt: bool = True,
                   sample: bool = False, samples: int = 1, overlay: bool = False, seed: int = 0,
-                  factor: Optional[int] = None) -> Video:
-    """`rollout_panels` composed into a `Video` (see the module docstring)."""
+                  factor: Optional[int] = None, progress: bool = False) -> Video:
+    """`rollout_panels` composed into a `Video` (see the module docstring); `progress` shows a
+    progress bar while the frames are composed."""
     panels, notes = rollout_panels(model, inp, cond, horizon, have_gt=have_gt, sample=sample,
                                    samples=samples, seed=seed)
-    frames = compose(panels, cond, overlay, factor, model.cfg.particles.n_particles)
+    frames = compose(panels, cond, overlay, factor, model.cfg.particles.n_particles, progress)
     return Video(frames, [p.title for p in panels], cond, notes)
 
 
@@ -173,14 +195,22 @@ def write_video(path, frames: np.ndarray, fps: float = 8.0) -> Path:
         raise ValueError(f"{path}: the video must be .mp4 or .gif")
     if fps <= 0:
         raise ValueError(f"fps must be > 0, got {fps}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if suffix == ".gif":
-        iio.imwrite(path, frames, duration=int(round(1000 / fps)), loop=0)
-        return path
-    writer = iio2.get_writer(path, fps=fps, codec="libx264", quality=8, macro_block_size=16)
+    tmp = path.with_name(f".{path.stem}.tmp{suffix}")  # renamed into place once complete
     try:
-        for frame in _pad16(frames):
-            writer.append_data(frame)
-    finally:
-        writer.close()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with cleanup_on_error(tmp):
+            if suffix == ".gif":
+                iio.imwrite(tmp, frames, duration=int(round(1000 / fps)), loop=0)
+            else:
+                writer = iio2.get_writer(tmp, fps=fps, codec="libx264", quality=8,
+                                         macro_block_size=16)
+                try:
+                    for frame in _pad16(frames):
+                        writer.append_data(frame)
+                finally:
+                    writer.close()
+            os.replace(tmp, path)
+    except Exception as e:  # OSError, or the encoder's own error when the disk is full
+        reason = os_error_message(e) if isinstance(e, OSError) else f"{type(e).__name__}: {e}"
+        raise OutputError(f"{path}: cannot write the video ({reason})") from None
     return path

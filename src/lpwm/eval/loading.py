@@ -50,13 +50,7 @@ def load_checkpoint_model(path, which: str = "last", device: str | torch.device 
 
 def checkpoint_info(path, which: str = "last") -> dict:
     """{"checkpoint": folder, "step": step} of the checkpoint `load_checkpoint_model` reads."""
-    import json
-
-    from lpwm.train.checkpoint import STATE_FILE, find_checkpoint
+    from lpwm.train.checkpoint import STATE_FILE, find_checkpoint, read_state
 
     folder = find_checkpoint(path, which)
-    try:
-        step = int(json.loads((folder / STATE_FILE).read_text())["step"])
-    except (OSError, ValueError, KeyError):
-        step = None
-    return {"checkpoint": str(folder), "step": step}
+    return {"checkpoint": str(folder), "step": read_state(folder / STATE_FILE)["step"]}

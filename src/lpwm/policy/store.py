@@ -14,14 +14,14 @@ Reading uses json and safetensors only; nothing is unpickled.
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
+
+from lpwm.safety import get_field, path_inside, read_json_file, safetensors_from_bytes
 
 from lpwm.train.checkpoint import atomic_write_bytes, atomic_write_json
 
@@ -29,6 +29,11 @@ FORMAT = "lpwm-policy"
 VERSION = 1
 META_FILE = "policy.json"
 KINDS = ("lpwm", "gcbc")
+
+
+# the fields of policy.json that the readers of each kind use (besides the common ones)
+_KIND_FIELDS = {"lpwm": (("mapping", dict), ("world", dict), ("world.config", dict)),
+                "gcbc": (("gcbc", dict),)}
 
 
 class PolicyError(ValueError):
@@ -94,15 +99,26 @@ def read_policy_meta(folder: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise PolicyError(f"{folder} is not a policy folder (no {META_FILE}); train one with "
                           "`lpwm policy train` or `lpwm policy train-gcbc`")
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise PolicyError(f"{path}: unreadable ({e})") from e
+    meta = read_json_file(path, PolicyError)
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
         raise PolicyError(f"{path}: format {meta.get('format')!r} version {meta.get('version')!r}; "
                           f"this lpwm reads {FORMAT!r} version {VERSION}")
     if meta.get("kind") not in KINDS:
         raise PolicyError(f"{path}: unknown policy kind {meta.get('kind')!r}")
+    where = str(path)
+    for key, tp in (("image_size", int), ("n_views", int), ("action_dim", int), ("train", dict),
+                    ("optim", dict), ("optim.loss", str), *_KIND_FIELDS[meta["kind"]]):
+        get_field(meta, key, tp, where, PolicyError)
+    if "particle_mapping" in meta:
+        get_field(meta, "particle_mapping", dict, where, PolicyError)
+    files = get_field(meta, "files", dict, where, PolicyError)
+    for name, entry in files.items():
+        at = f"{path}: files.{name}"
+        get_field(entry, "sha256", str, at, PolicyError)
+        file = path_inside(folder, get_field(entry, "file", str, at, PolicyError), f"{at}.file",
+                           PolicyError)
+        if file.parent != folder:
+            raise PolicyError(f"{at}.file: {entry['file']!r} is not a file name of {folder}")
     return meta
 
 
@@ -122,5 +138,6 @@ def load_policy(folder: str | Path, kind: str | None = None, device: str | torch
         data = path.read_bytes()
         if verify and hashlib.sha256(data).hexdigest() != entry["sha256"]:
             raise PolicyError(f"{path}: SHA-256 does not match {META_FILE} (corrupt file)")
-        weights[name] = {k: v.to(device) for k, v in load_safetensors(data).items()}
+        tensors = safetensors_from_bytes(data, str(path), PolicyError)
+        weights[name] = {k: v.to(device) for k, v in tensors.items()}
     return meta, weights

@@ -12,7 +12,10 @@ What it shows, from what the run folder holds (missing parts are said to be miss
   linked by relative path).
 
 Everything is embedded as base64 or linked relatively; the page has no script and no external
-reference, so it opens offline (and can be copied together with the run folder).
+reference, so it opens offline (and can be copied together with the run folder). Every value read
+from a file is HTML-escaped. Lines of metrics.jsonl and evaluation files that cannot be used (not
+UTF-8, not JSON, a "step" that is not a number, fields of the wrong type) are left out, and each
+is listed under "Problems" in the page, naming the file and the line or field.
 """
 from __future__ import annotations
 
@@ -20,9 +23,13 @@ import base64
 import html
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Optional
 
+from lpwm.safety import (OutputError, UnsafeInputError, check_writable, get_field,
+                         os_error_message, read_json_file, read_jsonl)
+from lpwm.train.checkpoint import atomic_write_bytes
 from lpwm.viz.svg import line_chart
 
 SKIP_KEYS = {"kind", "step", "time", "lr", "epoch", "warmup", "steps_per_s", "samples_per_s"}
@@ -30,19 +37,20 @@ EMBED_LIMIT = 16 * 2 ** 20
 MIME = {".png": "image/png", ".gif": "image/gif", ".mp4": "video/mp4"}
 
 
-def read_metrics(path) -> list[dict]:
-    """The records of a metrics.jsonl (unreadable lines are skipped: a run may be writing)."""
+def read_metrics(path, problems: Optional[list] = None) -> list[dict]:
+    """The records of a metrics.jsonl whose "step" is an integer (when present); every line
+    left out is described in `problems` (a run may be writing its last line)."""
+    records, bad = read_jsonl(path)
     out = []
-    path = Path(path)
-    if not path.is_file():
-        return out
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
+    for rec in records:
+        step = rec.get("step", 0)
+        if isinstance(step, bool) or not isinstance(step, int):
+            bad.append(f"{path}: a {str(rec.get('kind'))[:20]!r} record has step {step!r:.40}, "
+                       "not an integer")
             continue
-        if isinstance(rec, dict):
-            out.append(rec)
+        out.append(rec)
+    if problems is not None:
+        problems += bad
     return out
 
 
@@ -82,18 +90,47 @@ def loss_charts(records: list[dict], max_charts: int = 16) -> list[str]:
     return charts
 
 
-def find_eval_results(run: Path) -> list[tuple[Path, dict]]:
-    """Evaluation results JSON files (with "lpwm_eval") in RUN and RUN/eval/."""
+def find_eval_results(run: Path, problems: Optional[list] = None) -> list[tuple[Path, dict]]:
+    """Evaluation results JSON files (with "lpwm_eval") in RUN and RUN/eval/; one whose fields
+    are not what `lpwm eval` writes is left out and described in `problems`."""
     found = []
     for folder in (run, run / "eval"):
         for p in sorted(folder.glob("*.json")) if folder.is_dir() else []:
             try:
-                data = json.loads(p.read_text())
-            except (OSError, json.JSONDecodeError):
+                data = read_json_file(p)
+            except UnsafeInputError:
+                continue  # not JSON: not an evaluation file (other JSON files live here too)
+            if not (isinstance(data, dict) and "lpwm_eval" in data):
                 continue
-            if isinstance(data, dict) and "lpwm_eval" in data:
-                found.append((p, data))
+            try:
+                found.append((p, check_eval_results(data, str(p))))
+            except UnsafeInputError as e:
+                if problems is not None:
+                    problems.append(f"{e} (left out)")
     return found
+
+
+def check_eval_results(res: dict, where: str) -> dict:
+    """The fields of an `lpwm eval` results file that the report shows, checked; UnsafeInputError
+    naming the file and the field otherwise."""
+    for key in ("cond", "pred", "clips", "predicted_frames"):
+        get_field(res, key, int, where)
+    get_field(res, "split", str, where, default="")
+    for method in ("model", "copy_last"):
+        for metric, entry in get_field(res, method, dict, where).items():
+            at = f"{method}.{metric}"
+            if entry is None:
+                continue
+            get_field(res, f"{at}.mean", float, where)
+            get_field(res, f"{at}.std", float, where)
+            steps = get_field(res, f"{at}.per_step", list, where, default=[])
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in steps):
+                raise UnsafeInputError(f"{where}: field {at + '.per_step'!r}: expected a list of numbers")
+    notes = get_field(res, "notes", list, where, default=[])
+    if res.get("fvd") is not None:
+        get_field(res, "fvd.value", float, where)
+        get_field(res, "fvd.samples", int, where)
+    return dict(res, notes=[str(n) for n in notes])
 
 
 def _table(rows: list[list[str]]) -> str:
@@ -105,9 +142,10 @@ def _table(rows: list[list[str]]) -> str:
 def _eval_section(path: Path, res: dict) -> str:
     from lpwm.eval.protocol import table_rows
 
-    cap = (f"{html.escape(path.name)}: split {html.escape(str(res.get('split')))}, "
-           f"{res.get('clips')} clip(s), cond {res.get('cond')}, pred {res.get('pred')}, "
-           f"{res.get('predicted_frames')} predicted frames (mean ± std over frames)")
+    esc = _esc
+    cap = (f"{esc(path.name)}: split {esc(res.get('split'))}, {esc(res.get('clips'))} clip(s), "
+           f"cond {esc(res.get('cond'))}, pred {esc(res.get('pred'))}, "
+           f"{esc(res.get('predicted_frames'))} predicted frames (mean ± std over frames)")
     parts = [f"<h3>{cap}</h3>", _table(table_rows(res))]
     curves = []
     for name, entry in (("model", res["model"].get("psnr")), ("copy last", res["copy_last"].get("psnr"))):
@@ -118,6 +156,11 @@ def _eval_section(path: Path, res: dict) -> str:
         parts.append(line_chart(curves, "PSNR per predicted frame", x_label="frame"))
     parts += [f"<p class=note>{html.escape(n)}</p>" for n in res.get("notes", [])]
     return "\n".join(parts)
+
+
+def _esc(value) -> str:
+    """Any value read from a file, as HTML text."""
+    return html.escape(str(value))
 
 
 def _media(path: Path, base: Path, embed_limit: int) -> str:
@@ -166,8 +209,8 @@ def _run_summary(run: Path, records: list[dict]) -> str:
                      ["particles", f"M = {p['n_particles']}, L = {p['n_render']}"],
                      ["training", f"{t['steps']} steps, lr {t['lr']}, batch {cfg['data']['batch_size']}"],
                      ["data", str(cfg["data"]["path"])]]
-        except (OSError, json.JSONDecodeError, KeyError, TypeError):
-            rows.append(["config.json", "unreadable"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError):
+            rows.append(["config.json", "unreadable or not an lpwm config"])
     steps = [r["step"] for r in records if r.get("kind") == "train" and "step" in r]
     if steps:
         rows.append(["last logged step", str(max(steps))])
@@ -191,9 +234,11 @@ def write_report(run, out: Optional[str | Path] = None, embed_limit: int = EMBED
     if not run.is_dir():
         raise FileNotFoundError(f"{run}: no such run folder")
     out = Path(out) if out is not None else run / "report.html"
-    records = read_metrics(run / "metrics.jsonl")
+    check_writable(out, "report")
+    problems: list[str] = []
+    records = read_metrics(run / "metrics.jsonl", problems)
     charts = loss_charts(records)
-    evals = find_eval_results(run)
+    evals = find_eval_results(run, problems)
     pictures, videos = _media_files(run)
     base = out.parent
     body = [f"<h1>lpwm run report: {html.escape(str(run))}</h1>", "<h2>Run</h2>", _run_summary(run, records),
@@ -209,10 +254,17 @@ def write_report(run, out: Optional[str | Path] = None, embed_limit: int = EMBED
     notes = [r for r in records if r.get("kind") == "note" and r.get("message")]
     if notes:
         body.append("<h2>Notes from training</h2><ul>" + "".join(
-            f"<li>step {r.get('step')}: {html.escape(str(r['message']))}</li>" for r in notes) + "</ul>")
+            f"<li>step {_esc(r.get('step'))}: {_esc(r['message'])}</li>" for r in notes) + "</ul>")
+    if problems:
+        for p in problems:
+            print(f"warning: {p}", file=sys.stderr)
+        body.append("<h2>Problems</h2><ul>" + "".join(f"<li class=note>{_esc(p)}</li>"
+                                                      for p in problems) + "</ul>")
     page = (f"<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>lpwm report: "
             f"{html.escape(run.name)}</title><style>{STYLE}</style></head><body>\n"
             + "\n".join(body) + "\n</body></html>\n")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(page, encoding="utf-8")
+    try:
+        atomic_write_bytes(out, page.encode("utf-8"))
+    except OSError as e:
+        raise OutputError(f"report {out}: cannot write ({os_error_message(e)})") from None
     return out
