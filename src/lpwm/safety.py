@@ -31,6 +31,7 @@ import re
 import socket
 import tempfile
 import time
+import warnings
 from contextlib import contextmanager
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Iterator
@@ -147,7 +148,7 @@ def _first_line(e: BaseException, limit: int = 200) -> str:
 # ---------------------------------------------------------------------------------------------
 # weight files
 
-_TORCH_GLOBAL = re.compile(r"(?:Unsupported global: GLOBAL|global) ([\w.]+)")
+_TORCH_GLOBAL = re.compile(r"(?:GLOBAL|global:?) ([\w.]+)")
 
 
 def load_torch_state_dict(path: str | os.PathLike, what: str = "weights",
@@ -162,7 +163,9 @@ def load_torch_state_dict(path: str | os.PathLike, what: str = "weights",
     if not path.is_file():
         raise error(f"{path}: no such file ({what})")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's warnings about odd pickles: the error says it
+            warnings.simplefilter("ignore")
+            obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         found = _TORCH_GLOBAL.search(str(e))
         why = (f"it refers to {found.group(1)}, which a plain state dict never does"
@@ -179,8 +182,11 @@ def load_torch_state_dict(path: str | os.PathLike, what: str = "weights",
 
 
 def _torch_reason(e: BaseException) -> str:
+    text = str(e)
+    if "central directory" in text or "zip archive" in text:
+        return "not a complete zip archive: the file may be cut short"
     line = _first_line(e)
-    return "the file is cut short" if "weights_only" in line else line
+    return "unreadable" if "weights_only" in text else line
 
 
 def load_safetensors(path: str | os.PathLike, device: str = "cpu",
@@ -315,7 +321,7 @@ def read_jsonl(path: str | os.PathLike) -> tuple[list[dict], list[str]]:
 
 def os_error_message(e: OSError) -> str:
     """'PATH: No space left on device' (or the error's own text when it names no file)."""
-    reason = e.strerror or _first_line(e)
+    reason = e.strerror or str(e) or type(e).__name__
     if e.filename is not None:
         return f"{e.filename}: {reason}"
     return reason

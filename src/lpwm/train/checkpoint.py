@@ -273,7 +273,7 @@ def write_checkpoint(path: str | Path, model_state: dict[str, torch.Tensor],
         if isinstance(e, CheckpointWriteError):
             raise
         raise CheckpointWriteError(f"cannot write the checkpoint {path} "
-                                   f"({os_error_message(e)})") from None
+                                   f"({e.strerror or e})") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -111,6 +111,8 @@ def _run_record(cfg: LpwmConfig, info: dist_utils.DistInfo) -> dict[str, Any]:
 def _check_new(run: Path, overwrite: bool) -> RunLock:
     if run.exists() and not run.is_dir():
         raise RunDirError(f"{run} exists and is not a folder")
+    if (run / LOCK_FILE).is_file():  # a run: first of all, is another process writing it?
+        RunLock(run, created=False).acquire().release()
     _refuse_unusable(run, overwrite)
     created = not run.exists()
     try:
