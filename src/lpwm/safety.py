@@ -265,8 +265,8 @@ def get_field(record: Any, key: str | tuple[str, ...], expect: type | tuple[type
     node = record
     for i, part in enumerate(parts):
         if not isinstance(node, dict):
-            raise error(f"{where}: field {'.'.join(parts[:i])!r}: expected an object, "
-                        f"got {_json_kind(node)}")
+            field = f"field {'.'.join(parts[:i])!r}: " if i else ""
+            raise error(f"{where}: {field}expected an object, got {_json_kind(node)}")
         if part not in node:
             if default is not ...:
                 return default

@@ -317,8 +317,11 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
     model_state = load_safetensors(path / MODEL_FILE, device, CheckpointError)
     optim_state = None
     if load_optimizer and state.get("optim_structure") is not None:
-        optim_state = unflatten_state(state["optim_structure"],
-                                      load_safetensors(path / OPTIM_FILE, device, CheckpointError))
+        tensors = load_safetensors(path / OPTIM_FILE, device, CheckpointError)
+        try:
+            optim_state = unflatten_state(state["optim_structure"], tensors)
+        except CheckpointError as e:
+            raise CheckpointError(f"{state_path}: {e}") from None
     meta = {k: v for k, v in state.items() if k not in ("optim_structure",)}
     return Checkpoint(path=path, step=state["step"], config=state["config"],
                       model_state=model_state, optim_state=optim_state, meta=meta)
