@@ -42,12 +42,17 @@ class RunDirError(ValueError):
 
 
 def is_run(path: Path) -> bool:
-    """Whether `path` holds an lpwm run: its run.json carries "format": "lpwm-run"."""
+    """Whether `path` holds an lpwm run: its run.json carries "format": "lpwm-run" (runs started
+    before that marker existed: their run.json records the lpwm and torch versions)."""
     try:
         record = json.loads((Path(path) / RUN_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return False
-    return isinstance(record, dict) and record.get("format") == RUN_FORMAT
+    if not isinstance(record, dict):
+        return False
+    started = record.get("started")
+    legacy = isinstance(started, dict) and {"lpwm", "torch", "argv"} <= set(started)
+    return record.get("format") == RUN_FORMAT or legacy
 
 
 def _contents(run: Path) -> list[Path]:
