@@ -2,7 +2,6 @@
 case holds and how it was recorded: tests/golden/README.md)."""
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path

@@ -56,9 +56,10 @@ _GOOD_MAX_GROWTH = 100.0
 
 
 class NonFiniteLossError(RuntimeError):
-    """The loss or one of its terms became NaN or infinite; training stopped at `step`, before
-    that step's backward pass. `checkpoint` is the last good checkpoint (now also `last`, so that
-    a resume starts from it); `set_aside` describes the newer checkpoints left out as diverged."""
+    """The loss or one of its terms became NaN or infinite; training stopped at `step` (on the
+    CPU before that step's backward pass). `checkpoint` is the last good checkpoint (now also
+    `last`, so that a resume starts from it); `set_aside` describes the newer checkpoints left
+    out as diverged."""
 
     def __init__(self, step: int, terms: dict[str, float], checkpoint: Path | None,
                  checkpoint_step: int | None, set_aside: str = "", run: Path | None = None):
