@@ -301,3 +301,39 @@ def test_a_full_disk_during_a_checkpoint_stops_in_one_line(tmp_path, monkeypatch
     from lpwm.safety import FolderLock
 
     FolderLock(run).acquire().release()  # and the lock was released
+
+
+_DDP_NAN_SCRIPT = """
+import sys
+from pathlib import Path
+import torch
+from train_standin import StandInModel, make_trainer, standin_config
+from lpwm.train.distributed import shutdown_distributed
+from lpwm.train.trainer import NonFiniteLossError
+
+torch.set_num_threads(1)
+out = Path(sys.argv[1])
+torch.manual_seed(0)
+# NaN from call 7 on: the first micro-batch of step 4 (two per step), on both processes
+trainer = make_trainer(out / "run", standin_config(steps=8, grad_accum=2),
+                       model=StandInModel(nan_at_call=7, nan_in_logs=False))
+try:
+    trainer.fit()
+    result = "finished"
+except NonFiniteLossError as e:
+    result = f"stopped at {e.step}, after step {trainer.step}, good {e.checkpoint.name}"
+(out / f"rank{trainer.info.rank}.txt").write_text(result)
+shutdown_distributed(wait=True)
+"""
+
+
+def test_ddp_processes_stop_together_before_a_non_finite_backward(tmp_path):
+    script = tmp_path / "ddp_nan.py"
+    script.write_text(_DDP_NAN_SCRIPT)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+           "2", str(script), str(tmp_path)]
+    proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    results = [(tmp_path / f"rank{r}.txt").read_text() for r in (0, 1)]
+    assert results[0] == results[1]  # no process hangs in a backward the other skipped
+    assert results[0].startswith("stopped at 4, after step 3, good step_00000002-")
