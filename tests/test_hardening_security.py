@@ -250,11 +250,9 @@ def _assert_safe_refusal(text: str, path: Path, tmp_path: Path) -> None:
 
 
 def test_convert_reference_refuses_unsafe_and_broken_weight_files(tmp_path, capsys):
-    from lpwm.reference.fixtures import default_reference_dir
+    from lpwm.presets import PAPER_DIR
 
-    hparams = default_reference_dir() / "configs" / "balls.json"
-    if not hparams.is_file():
-        pytest.skip("reference configs not found")
+    hparams = PAPER_DIR / "balls.json"  # one of the reference's configs, shipped as a preset
     for kind, path in _weight_files(tmp_path).items():
         rc, text = _cli(["convert-reference", str(path), str(hparams), "--out",
                          str(tmp_path / f"o-{kind}")], capsys)
