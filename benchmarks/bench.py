@@ -158,9 +158,9 @@ def _rollout_fn(model, clip, horizon: int, mode: str, device, run_mode: str, use
 def measure(args) -> dict:
     """One measurement in this process (the subprocess side of `main`)."""
     import torch
-    from lpwm.config import get_preset
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
     from lpwm.types import Batch
-    from lpwm.world_model import build_model
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

@@ -84,9 +84,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 
-    from lpwm.config import get_preset
     from lpwm.data.dataset import WindowDataset
-    from lpwm.world_model import build_model
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
 
     torch.set_num_threads(args.threads)
     cfg = get_preset(args.preset)

@@ -62,12 +62,13 @@ import numpy as np
 import torch
 
 from lpwm.conditioning import conditioned_rollout
-from lpwm.config import LossConfig, ModelConfig, ParticleConfig, WorldConfig, get_preset
+from lpwm.config import LossConfig, ModelConfig, ParticleConfig, WorldConfig
 from lpwm.data.dataset import WindowDataset, collate
 from lpwm.data.format import read_index
 from lpwm.eval.protocol import copy_last_frames
+from lpwm.models import build_model
+from lpwm.presets import get_preset
 from lpwm.types import Batch
-from lpwm.world_model import build_model
 
 VARIANTS = {
     "none": dict(views=1),

@@ -32,7 +32,8 @@ import torch
 from lpwm.data.dataset import WindowDataset, collate
 from lpwm.eval.loading import load_checkpoint_model
 from lpwm.objective import elbo
-from lpwm.world_model import WorldOutput, sample_gauss
+from lpwm.utils import sample_gauss
+from lpwm.world_model import WorldOutput
 
 TERMS = {"total": "kl_dyn", "positions": "loss_kl_kp_dyn", "transparency": "loss_kl_obj_on_dyn",
          "scale": "loss_kl_scale_dyn", "depth": "loss_kl_depth_dyn", "features": "loss_kl_feat_dyn"}

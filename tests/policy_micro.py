@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lpwm.config import apply_overrides, get_preset
+from lpwm.config import apply_overrides
 from lpwm.data.format import Episode, done_from_length, write_dataset
-from lpwm.world_model import build_model
+from lpwm.models import build_model
+from lpwm.presets import get_preset
 
 SIZE = 16
 MICRO = ["model.particles.image_size=16", "model.particles.patch_size=4",

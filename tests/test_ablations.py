@@ -9,9 +9,9 @@ import torch
 from lpwm.config import LossConfig
 from lpwm.context import ContextModule
 from lpwm.dynamics import DynamicsModule
+from lpwm.models import build_model
 from lpwm.nn.tokens import TokenPool
 from lpwm.nn.transformer import KVCache
-from lpwm.world_model import build_model
 
 from test_conditioning import _one_thread, perturb, random_batch, small_model_config, train_steps  # noqa: F401
 

@@ -20,9 +20,10 @@ from lpwm.conditioning import text as text_mod
 from lpwm.conditioning.text import TextEncoder
 from lpwm.config import LossConfig, ModelConfig, ParticleConfig, WorldConfig
 from lpwm.context import ContextModule
+from lpwm.models import build_model
 from lpwm.nn.transformer import KVCache
 from lpwm.types import Batch
-from lpwm.world_model import WorldModel, build_model
+from lpwm.world_model import WorldModel
 
 
 @pytest.fixture(autouse=True)

@@ -11,7 +11,7 @@ import torch
 from lpwm.conditioning.text import (MINILM_DIM, MiniLMEncoder, T5Encoder, TextEncoderError,
                                     get_text_encoder, minilm_path, text_encoder_for)
 from lpwm.config import LossConfig, WorldConfig
-from lpwm.world_model import build_model
+from lpwm.models import build_model
 
 from test_conditioning import random_batch, small_model_config
 

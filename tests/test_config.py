@@ -2,7 +2,8 @@ import json
 
 import pytest
 
-from lpwm.config import ConfigError, LpwmConfig, apply_overrides, get_preset
+from lpwm.config import ConfigError, LpwmConfig, apply_overrides
+from lpwm.presets import get_preset
 
 
 def test_presets_round_trip_json():
@@ -33,3 +34,16 @@ def test_overrides_apply():
     assert cfg.train.lr == 0.01 and cfg.model.world.horizon == 6
     with pytest.raises(ConfigError, match="unknown key"):
         apply_overrides(cfg, ["train.nope=1"])
+
+
+def test_every_model_kind_the_config_accepts_is_built():
+    from lpwm.config import MODEL_KINDS
+    from lpwm.models import MODELS, build_model
+
+    assert set(MODELS) == set(MODEL_KINDS)
+    with pytest.raises(ConfigError, match="model.kind"):
+        apply_overrides(get_preset("tiny"), ["model.kind=vqvae"])
+    for kind, preset in (("lpwm", "tiny"), ("dvae", "dvae-tiny")):
+        cfg = get_preset(preset)
+        assert cfg.model.kind == kind
+        assert type(build_model(cfg.model)).__name__ == {"lpwm": "WorldModel", "dvae": "DVAEWorldModel"}[kind]

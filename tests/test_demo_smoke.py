@@ -83,9 +83,9 @@ def test_default_demo_fine_tunes_the_shipped_weights(tmp_path):
     and is a trained model (its weights are not the random initialisation)."""
     from safetensors.torch import load_file
 
-    from lpwm.config import get_preset
     from lpwm.demo import FINETUNE_LR, demo_config, pretrained_weights
-    from lpwm.world_model import build_model
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
 
     cfg = demo_config(DemoPlan(), tmp_path / "data")
     assert cfg.train.init_from == str(pretrained_weights()) and cfg.train.lr == FINETUNE_LR

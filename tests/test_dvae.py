@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from lpwm.baselines.dvae import DVAEWorldModel, PatchRollout, check_dvae_config
-from lpwm.config import ConfigError, LossConfig, ModelConfig, get_preset
-from lpwm.world_model import build_model
+from lpwm.config import ConfigError, LossConfig, ModelConfig
+from lpwm.models import build_model
+from lpwm.presets import get_preset
 
 from test_conditioning import (_one_thread, hash_encoder, perturb, random_batch,  # noqa: F401
                                small_model_config, train_steps)
@@ -23,7 +24,6 @@ def dvae_config(n_views: int = 1, **world) -> ModelConfig:
 
 
 def test_build_and_presets():
-    import lpwm.baselines  # noqa: F401  (registers the presets)
     model = build_model(dvae_config())
     assert isinstance(model, DVAEWorldModel)
     for name, ref in (("dvae-tiny", "tiny"), ("dvae-small", "bench-small")):

@@ -20,8 +20,8 @@ from lpwm.demo import micro_config
 from lpwm.eval.protocol import EvalSettings, copy_last_frames, evaluate
 from lpwm.metrics.fvd import preprocess_videos
 from lpwm.metrics.image import ssim
+from lpwm.models import build_model
 from lpwm.train.checkpoint import CheckpointManager
-from lpwm.world_model import build_model
 
 COND, PRED = 2, 8
 torch.set_num_threads(1)  # the machines running the tests are shared

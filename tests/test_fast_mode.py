@@ -83,9 +83,9 @@ def test_fast_losses_match_reference(name):
 
 
 def test_fast_training_step_has_finite_float32_grads():
-    from lpwm.config import get_preset
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
     from lpwm.types import Batch
-    from lpwm.world_model import build_model
     cfg = get_preset("tiny")
     cfg.model.particles.image_size = 32
     cfg.model.particles.n_particles = 16
@@ -106,10 +106,10 @@ def test_fast_training_step_has_finite_float32_grads():
 def test_cnn_recompute_gives_identical_gradients():
     """The memory option (particles/spatial.py `set_cnn_recompute`): CNN activations recomputed
     in backward give bit-identical losses and gradients."""
-    from lpwm.config import get_preset
+    from lpwm.models import build_model
     from lpwm.particles.spatial import set_cnn_recompute
+    from lpwm.presets import get_preset
     from lpwm.types import Batch
-    from lpwm.world_model import build_model
     cfg = get_preset("tiny")
     s, t = cfg.model.particles.image_size, cfg.model.world.horizon
     torch.manual_seed(0)

@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import torch
 
-from lpwm.config import get_preset
+from lpwm.models import build_model
+from lpwm.presets import get_preset
 from lpwm.train.monitor import HealthWatch
 from lpwm.types import Batch
-from lpwm.world_model import build_model, particle_health
+from lpwm.world_model import particle_health
 
 
 def test_health_watch_warns_on_changes_only():

@@ -150,7 +150,7 @@ def test_a_world_model_trains_with_the_switch_on():
     """Trained from the start (`--set model.world.policy_goal_layers=2`): the ELBO's
     context KL reaches the goal path, and a rollout in policy mode runs with the KV cache."""
     from lpwm.config import LossConfig
-    from lpwm.world_model import build_model
+    from lpwm.models import build_model
     from test_conditioning import random_batch, small_model_config, train_steps
 
     torch.manual_seed(0)

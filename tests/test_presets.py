@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from lpwm.config import ConfigError, LpwmConfig, get_preset
+from lpwm.config import ConfigError, LpwmConfig
+from lpwm.presets import get_preset
 from lpwm.presets import PAPER_DIR, paper_config_files, paper_preset_names
 from lpwm.train.cli import build_config
 

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from lpwm.config import get_preset
 from lpwm.particles.decoder import (ParticleDecoder, box_origins, box_side, composite,
                                     place_glimpses, render_boxes)
+from lpwm.presets import get_preset
 
 
 def _inputs(seed: int, n=3, l=6, s=8, h=32, scale_shift=-1.0, dtype=torch.float32):

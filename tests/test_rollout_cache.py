@@ -3,9 +3,9 @@ plain per-step recomputation (`rollout(..., use_cache=False)`) within float tole
 import pytest
 import torch
 
-from lpwm.config import get_preset
+from lpwm.models import build_model
+from lpwm.presets import get_preset
 from lpwm.rollout import rollout
-from lpwm.world_model import build_model
 
 FIELDS = ("frames", "z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg", "z_context")
 

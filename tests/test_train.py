@@ -10,7 +10,6 @@ import random
 import signal
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +30,9 @@ torch.set_num_threads(1)
 
 
 def _env() -> dict[str, str]:
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(HERE))
+    # tests/ first, then whatever put the lpwm under test on the path
+    path = os.pathsep.join(p for p in (str(HERE), os.environ.get("PYTHONPATH", "")) if p)
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=path)
     for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(name, None)
     return env
@@ -311,9 +312,10 @@ def test_cli_help_and_bad_arguments(tmp_path, capsys):
 def test_cli_train_then_resume_on_a_real_dataset(tmp_path, capsys, monkeypatch):
     from lpwm.data.generators.balls import tiny_dataset
 
-    world_model = types.ModuleType("lpwm.world_model")  # the stand-in behind build_model
-    world_model.build_model = lambda model_cfg: StandInModel(image=model_cfg.particles.image_size)
-    monkeypatch.setitem(sys.modules, "lpwm.world_model", world_model)
+    import lpwm.models
+
+    monkeypatch.setattr(lpwm.models, "build_model",  # the stand-in behind the trainer's model
+                        lambda model_cfg: StandInModel(image=model_cfg.particles.image_size))
     data = tiny_dataset(tmp_path / "data", episodes=10, frames=6, image_size=16)
     run = tmp_path / "run"
     sets = ["model.particles.image_size=16", "model.particles.n_particles=4",
@@ -440,9 +442,9 @@ def test_ctx_kl_scale_weights_only_the_context_kl():
     """loss = 0.1 * nu * (... + beta_dyn * (kl_dyn + ctx_kl_scale * kl_ctx) + ...)."""
     from dataclasses import replace
 
-    from lpwm.config import get_preset
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
     from lpwm.types import Batch
-    from lpwm.world_model import build_model
 
     cfg = get_preset("tiny")
     torch.manual_seed(0)

@@ -20,7 +20,8 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from lpwm.config import LpwmConfig, get_preset
+from lpwm.config import LpwmConfig
+from lpwm.presets import get_preset
 from lpwm.types import Batch
 
 IMAGE = 8

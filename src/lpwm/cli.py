@@ -12,6 +12,7 @@ _REGISTRARS = [
     ("lpwm.train.cli", "register"),
     ("lpwm.policy.cli", "register"),
     ("lpwm.eval_cli", "register"),
+    ("lpwm.demo", "register"),
 ]
 
 

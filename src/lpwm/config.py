@@ -1,16 +1,16 @@
-"""Typed configuration tree for lpwm, with presets, strict parsing and a JSON round trip.
+"""Typed configuration tree for lpwm, with strict parsing and a JSON round trip (named configs:
+`lpwm.presets`).
 
 Every component has one dataclass. Unknown keys and values of the wrong type are rejected with
 a message that names the full dotted key, so a misspelt option can never silently disable a
 feature (the reference's `ep_done_mask` bug).
 
-    cfg = get_preset("tiny")
+    cfg = LpwmConfig()                   # or lpwm.presets.get_preset("tiny")
     cfg = apply_overrides(cfg, ["model.particles.patch_size=8", "train.steps=100"])
     LpwmConfig.from_dict(json.loads(Path("config.json").read_text()))
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import typing
@@ -172,6 +172,10 @@ class WorldConfig:
         _choice(self, prefix, "text_encoder", ["minilm", "t5", "precomputed"])
 
 
+# the model kinds `lpwm.models.MODELS` builds
+MODEL_KINDS = ("lpwm", "dvae")
+
+
 @dataclass
 class ModelConfig:
     """Which model and its components. `kind` is "lpwm" (particles) or "dvae" (patch baseline)."""
@@ -181,7 +185,7 @@ class ModelConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
 
     def validate(self, prefix: str) -> None:
-        _choice(self, prefix, "kind", ["lpwm", "dvae"])
+        _choice(self, prefix, "kind", list(MODEL_KINDS))
         self.particles.validate(prefix + ".particles")
         self.world.validate(prefix + ".world")
 
@@ -410,97 +414,3 @@ def _positive(obj: Any, prefix: str, names: list[str]) -> None:
 def _choice(obj: Any, prefix: str, name: str, options: list[str]) -> None:
     if getattr(obj, name) not in options:
         raise ConfigError(f"{prefix}.{name}={getattr(obj, name)!r}: expected one of {options}")
-
-
-# ---------------------------------------------------------------------------------------------
-# presets
-
-
-def _tiny() -> LpwmConfig:
-    """Trains on a 2-core CPU in minutes: 32x32 frames, M=16 patch particles (8x8 patches),
-    L=6 rendered, 8-px glimpses, D=64, T=4 (clips of 5 frames). Pair it with
-    `lpwm data make balls-stochastic --size 32`."""
-    p = ParticleConfig(image_size=32, patch_size=8, n_particles=16, n_render=6, anchor_s=0.25,
-                       feat_dim=4, bg_feat_dim=4, obj_res_from_fc=4, obj_base_ch=16,
-                       obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16, mlp_hidden_dim=64,
-                       obj_ch_mult=(1, 2, 2), obj_ch_mult_prior=(1, 2), bg_ch_mult=(1, 1, 2, 2))
-    w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2)
-    return LpwmConfig(model=ModelConfig(particles=p, world=w),
-                      loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08),
-                      data=DataConfig(batch_size=8),
-                      train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200))
-
-
-def _single_image(cfg: LpwmConfig) -> LpwmConfig:
-    """The same particles as single-image DLPv3 (horizon 1: frames are independent images)."""
-    cfg.model.world.horizon = 1
-    cfg.data.batch_size = 16
-    return cfg
-
-
-def _tiny_dlp() -> LpwmConfig:
-    return _single_image(_tiny())
-
-
-def _small() -> LpwmConfig:
-    """64x64 frames, M=64 patch particles, L=12 rendered, D=128: a laptop-CPU hour or a GPU."""
-    cfg = _tiny()
-    p = cfg.model.particles
-    p.image_size, p.patch_size, p.n_particles, p.n_render = 64, 8, 64, 12
-    p.mlp_hidden_dim = 128
-    cfg.model.world.dim, cfg.model.world.ctx_heads, cfg.model.world.dyn_heads = 128, 4, 4
-    cfg.model.world.ctx_layers = 2
-    cfg.train.lr = 3e-4
-    return cfg
-
-
-def _small_dlp() -> LpwmConfig:
-    return _single_image(_small())
-
-
-def _bench_small() -> LpwmConfig:
-    """The project's benchmark configuration (benchmarks/, docs/performance.md; about 7.0M parameters)."""
-    p = ParticleConfig(image_size=64, patch_size=8, n_particles=64, n_render=16, anchor_s=0.25,
-                       feat_dim=4, bg_feat_dim=4, obj_res_from_fc=4, obj_ch_mult_prior=(1, 2),
-                       obj_ch_mult=(1, 2, 2), obj_base_ch=32, obj_final_cnn_ch=32,
-                       bg_res_from_fc=8, bg_ch_mult=(1, 1, 2, 2), bg_base_ch=32,
-                       bg_final_cnn_ch=32, mlp_hidden_dim=256, enc_layers=1, enc_heads=1)
-    w = WorldConfig(horizon=8, context_dim=7, dim=128, ctx_layers=2, ctx_heads=4, dyn_layers=2,
-                    dyn_heads=4, dropout=0.1)
-    return LpwmConfig(model=ModelConfig(particles=p, world=w),
-                      loss=LossConfig(recon="mse", beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08,
-                                      kl_balance=0.01),
-                      data=DataConfig(batch_size=4), train=TrainConfig(lr=8e-5))
-
-
-PRESETS: dict[str, typing.Callable[[], LpwmConfig]] = {
-    "tiny": _tiny,
-    "tiny-dlp": _tiny_dlp,
-    "small": _small,
-    "small-dlp": _small_dlp,
-    "bench-small": _bench_small,
-}
-
-
-def register_preset(name: str, factory: typing.Callable[[], LpwmConfig]) -> None:
-    PRESETS[name] = factory
-
-
-def get_preset(name: str) -> LpwmConfig:
-    """A fresh copy of a named preset (see `PRESETS`; the DVAE baseline registers its own, and
-    `lpwm.presets` the paper's per-dataset configs as `paper/<name>`)."""
-    _load_paper_presets()
-    if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
-    return copy.deepcopy(PRESETS[name]().validate())
-
-
-def _load_paper_presets() -> None:
-    """Import the modules that register more presets (the DVAE baseline's, the paper's)."""
-    import importlib
-    for mod in ("lpwm.baselines", "lpwm.presets"):
-        try:
-            importlib.import_module(mod)
-        except ImportError as e:
-            if e.name != mod:
-                raise

@@ -24,7 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
-from lpwm.config import LpwmConfig, get_preset
+from lpwm.config import LpwmConfig
+from lpwm.presets import get_preset
+from lpwm.utils import wrap
 
 GENERATOR = "balls-stochastic"
 COND, PRED = 4, 8  # evaluation: 4 conditioning frames (T = 4 allows up to 5), 8 predicted
@@ -225,8 +227,6 @@ def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `lpwm demo`."""
-    from lpwm.eval_cli import wrap
-
     p = subparsers.add_parser(
         "demo", help="make data, train the tiny preset on the CPU, evaluate, write a report",
         description=wrap("The end-to-end demo: the balls-stochastic dataset, a preset (tiny) trained "

@@ -1,11 +1,10 @@
-"""`lpwm eval`, `lpwm generate`, `lpwm viz`, `lpwm report` and `lpwm demo`.
+"""`lpwm eval`, `lpwm generate`, `lpwm viz` and `lpwm report` (`lpwm demo`: lpwm.demo).
 
     lpwm eval runs/tiny --data data/balls --cond 4 --pred 6 --out runs/tiny/eval.json
     lpwm generate runs/tiny --data data/balls --cond 4 --horizon 20 --sample --samples 2 \\
         --overlay --out runs/tiny/videos/rollout.mp4
     lpwm viz runs/tiny --data data/balls --out runs/tiny/viz/decomposition.png
     lpwm report runs/tiny
-    lpwm demo --out runs/demo
 
 Bad arguments exit with code 2 and a one-line message (the dispatcher in lpwm.cli prints
 ValueError / FileNotFoundError messages).
@@ -14,19 +13,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-import textwrap
 from pathlib import Path
 
 from lpwm.safety import check_writable
+from lpwm.utils import wrap
 
 CKPT_HELP = "a run folder (its checkpoint chosen by --which) or a checkpoint folder"
 MAX_FRAMES = 1000  # `lpwm generate` refuses longer videos without --force
 MAX_VIDEO_GIB = 2
-
-
-def wrap(text: str) -> str:
-    """A help description wrapped to 88 columns (the raw formatter keeps the examples' layout)."""
-    return textwrap.fill(text, 88)
 
 
 def _common(p: argparse.ArgumentParser, data_required: bool = True) -> None:
@@ -39,7 +33,7 @@ def _common(p: argparse.ArgumentParser, data_required: bool = True) -> None:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the evaluation, generation, visualisation, report and demo commands."""
+    """Add the evaluation, generation, visualisation and report commands."""
     raw = argparse.RawDescriptionHelpFormatter
 
     p = subparsers.add_parser(
@@ -124,10 +118,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--link-videos", action="store_true",
                    help="link videos by relative path instead of embedding them")
     p.set_defaults(func=run_report)
-
-    from lpwm.demo import register as register_demo
-
-    register_demo(subparsers)
 
 
 # ------------------------------------------------------------------------------- eval

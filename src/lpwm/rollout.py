@@ -28,7 +28,7 @@ import torch
 from lpwm.nn.tokens import TextTokens, split_text
 
 from lpwm.nn.transformer import KVCache
-from lpwm.world_model import WorldModel, sample_gauss
+from lpwm.utils import sample_gauss
 
 # state order of ContextModule / DynamicsModule, and of the decoder
 _KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")
@@ -82,7 +82,7 @@ def rollout_lengths(T: int, clip: torch.Tensor, cond: int, horizon: int, mode: s
 
 
 @torch.no_grad()
-def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actions, lang, goal,
+def rollout(model: torch.nn.Module, clip, cond, horizon, mode, deterministic, actions, lang, goal,
             use_cache: bool = True) -> Rollout:
     """Reference `sample_from_x` semantics (docs/reference.md §5), with each
     ground-truth frame encoded once instead of once per step.
@@ -90,7 +90,8 @@ def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actio
     clip [B, F, C, H, W] (views folded into B, view inner); actions [B, >=cond+horizon, A]
     (padded with its last action when shorter); lang [B, K, E]; goal [B, C, H, W].
     use_cache: KV-cached steps and batched ground-truth context (module docstring); False runs
-    the plain per-step recomputation.
+    the plain per-step recomputation. model: a dynamic `lpwm.world_model.WorldModel` (which
+    imports this module for `WorldModel.rollout`).
     """
     need, n_total, actions = rollout_lengths(model.cfg.world.horizon, clip, cond, horizon, mode,
                                              actions)
@@ -100,7 +101,7 @@ def rollout(model: "WorldModel", clip, cond, horizon, mode, deterministic, actio
     hist, z_ctx = run(model, gt, cond, n_total, mode, deterministic, actions, lang, goal_proj)
     cond_rend = model.decode_selected(*(hist[k][:, :cond] for k in _DEC_KEYS), gt.render_idx[:, :cond])
     frames = [model.to_rgb(cond_rend.rec)]
-    idx = WorldModel.generated_render_idx(hist["z_transp"][:, cond:], model.cfg.particles.n_render)
+    idx = model.generated_render_idx(hist["z_transp"][:, cond:], model.cfg.particles.n_render)
     if horizon > 0:
         gen = model.decode_selected(*(hist[k][:, cond:] for k in _DEC_KEYS), idx)
         frames.append(model.to_rgb(gen.rec))

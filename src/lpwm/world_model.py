@@ -3,7 +3,7 @@
 One module owns each part once: `encoder` (DLPv3 posterior), `decoder`, `context` (latent
 inverse dynamics + latent policy) and `dynamics`. With `horizon == 1` it is single-image DLPv3.
 
-    model = build_model(cfg.model)
+    model = WorldModel(cfg.model)        # any model.kind: lpwm.models.build_model
     out = model(x)                       # x [B, F, C, H, W] in [0, 1]
 
 Frames enter in [0, 1]. With ``model.particles.normalize_rgb`` the model works in [-1, 1]:
@@ -28,6 +28,8 @@ from lpwm.objective import chamfer, elbo
 from lpwm.particles.decoder import ParticleDecoder, Rendering, to_model_pixels, to_rgb
 from lpwm.particles.init import reference_conv_init
 from lpwm.particles.model import ParticleEncoder, ParticleEncoding, gather_particles
+from lpwm.rollout import rollout as generate_rollout
+from lpwm.utils import sample_gauss
 
 
 @dataclass
@@ -63,10 +65,6 @@ def particle_health(out: WorldOutput, x: torch.Tensor) -> dict[str, torch.Tensor
     err = (out.rec.float() - x).square().sum()
     return {"rendered_on": on.float().sum(-1).mean(), "fg_area": 1 - r.bg_mask.float().mean(),
             "fg_gain": 1 - err / err_bg.clamp_min(1e-8)}
-
-
-def sample_gauss(mu: torch.Tensor, logvar: torch.Tensor, deterministic: bool) -> torch.Tensor:
-    return mu if deterministic else mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
 
 
 class WorldModel(nn.Module):
@@ -187,8 +185,7 @@ class WorldModel(nn.Module):
             raise ValueError("rollouts need a dynamics model (model.world.horizon > 1)")
         if mode not in ("policy", "latent_action"):
             raise ValueError(f"mode={mode!r}: expected 'policy' or 'latent_action'")
-        from lpwm.rollout import rollout
-        return rollout(self, clip, cond, horizon, mode, deterministic, actions, lang, goal)
+        return generate_rollout(self, clip, cond, horizon, mode, deterministic, actions, lang, goal)
 
     @torch.no_grad()
     def sample_images(self, batch, rows: int = 4) -> torch.Tensor:
@@ -220,18 +217,3 @@ class WorldModel(nn.Module):
             self._perceptual.to(next(self.parameters()).device)
         return self._perceptual
 
-
-def build_model(cfg: ModelConfig) -> nn.Module:
-    """The model a config describes: model.kind "lpwm" -> `WorldModel` (with language
-    conditioning `lpwm.conditioning.model.LanguageWorldModel`, which embeds instructions and
-    keeps the padding mask); "dvae" -> the patch baseline `lpwm.baselines.dvae.DVAEWorldModel`.
-    Both have ``compute_loss(batch, loss_cfg, warmup)`` and ``rollout(...)``."""
-    if cfg.kind == "dvae":
-        from lpwm.baselines.dvae import DVAEWorldModel
-        return DVAEWorldModel(cfg)
-    if cfg.kind != "lpwm":
-        raise ValueError(f"model.kind={cfg.kind!r}: expected 'lpwm' or 'dvae'")
-    if cfg.world.language_dim > 0 and cfg.world.horizon > 1:
-        from lpwm.conditioning.model import LanguageWorldModel
-        return LanguageWorldModel(cfg)
-    return WorldModel(cfg)

@@ -26,11 +26,11 @@ KL of the static frames' patch latents to N(0, I) weighted ``beta_kl * kl_balanc
 LPWM gives its appearance features), and ``beta_dyn`` times the dynamics KL (posterior vs the
 teacher-forced prior) plus the context KL (inverse dynamics vs latent policy).
 
-Presets: "dvae-tiny" (next to "tiny") and "dvae-small" (next to "bench-small").
+Presets (`lpwm.presets`): "dvae-tiny" (next to "tiny") and "dvae-small" (next to
+"bench-small"). `lpwm.models.build_model` builds this model for ``model.kind="dvae"``.
 """
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -38,8 +38,7 @@ from typing import Optional
 import torch
 from torch import nn
 
-from lpwm.config import (ConfigError, LossConfig, LpwmConfig, ModelConfig, ParticleConfig,
-                         get_preset, register_preset)
+from lpwm.config import ConfigError, LossConfig, ModelConfig, ParticleConfig
 from lpwm.context import ContextOut, LatentActionModule
 from lpwm.dynamics import LatentDynamicsBase
 from lpwm.nn.cnn import CNNDecoder, CNNEncoder
@@ -319,35 +318,3 @@ def dvae_elbo(out: DVAEOutput, x: torch.Tensor, cfg: LossConfig, warmup: bool = 
                     psnr=-10 * torch.log10(((out.rec - x) ** 2).mean()))
     return loss, {k: v.detach() for k, v in logs.items()}
 
-
-# ---------------------------------------------------------------------------------------------
-# presets
-
-
-def _dvae_from(name: str, feat_dim: int, base_ch: int, ch_mult: tuple[int, ...]) -> LpwmConfig:
-    """The LPWM preset `name` with the DVAE's patch grid: f = patch_size, M = (H/f)^2 patches
-    of `feat_dim` latents, a CNN of widths base_ch * ch_mult (chosen so that the parameter
-    count is close to the LPWM preset's, as the paper's baseline)."""
-    cfg = copy.deepcopy(get_preset(name))
-    p = cfg.model.particles
-    cfg.model.kind = "dvae"
-    p.feat_dim, p.bg_base_ch, p.bg_ch_mult = feat_dim, base_ch, tuple(ch_mult)
-    p.n_particles = (p.image_size // p.patch_size) ** 2
-    check_dvae_config(p)
-    return cfg
-
-
-def _dvae_tiny() -> LpwmConfig:
-    """Next to "tiny" (1.0M parameters): 64x64, f = 8 (M = 64 patches), d_p = 16, D = 64;
-    0.9M parameters."""
-    return _dvae_from("tiny", 16, 32, (1, 1, 2, 2))
-
-
-def _dvae_small() -> LpwmConfig:
-    """Next to "bench-small" (7.0M parameters): 64x64, f = 8 (M = 64 patches), d_p = 32,
-    D = 128; 6.6M parameters."""
-    return _dvae_from("bench-small", 32, 64, (1, 2, 2, 4))
-
-
-register_preset("dvae-tiny", _dvae_tiny)
-register_preset("dvae-small", _dvae_small)

@@ -1,7 +1,7 @@
 """`LanguageWorldModel`: the LPWM world model with instructions embedded on the fly and the
 language padding mask kept (paper Appendix "Language conditioning"; docs/conditioning.md).
 
-`lpwm.world_model.build_model` returns it for configs with ``model.world.language_dim > 0``.
+`lpwm.models.build_model` returns it for configs with ``model.world.language_dim > 0``.
 Everything else is `WorldModel`'s:
 
 - ``compute_loss(batch, ...)``: a batch with ``instruction`` strings but no ``text_embed`` is

@@ -292,7 +292,7 @@ def load_lpwm_policy(folder, device="cpu"):
 def lpwm_policy_from(meta: dict, weights: dict, device="cpu"):
     """`load_lpwm_policy` on an already loaded (policy.json, weights) pair of `load_policy`."""
     from lpwm.config import LpwmConfig
-    from lpwm.world_model import build_model
+    from lpwm.models import build_model
 
     world_cfg = LpwmConfig.from_dict(meta["world"]["config"])
     world = build_model(world_cfg.model)

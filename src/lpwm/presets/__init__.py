@@ -1,21 +1,31 @@
-"""The paper's per-dataset configurations as named presets: `paper/<name>`.
+"""Named configurations, all registered here: `get_preset(name)` and `PRESETS`.
+
+- the presets written in code (`lpwm.presets.builtin`): "tiny", "tiny-dlp", "small",
+  "small-dlp", "bench-small", and the DVAE baseline's "dvae-tiny", "dvae-small";
+- the paper's per-dataset configurations, `paper/<name>`.
 
 `paper/*.json` are the reference implementation's `configs/*.json`, unchanged (its keys; see
-paper/README.md). Each preset is converted when it is asked for, by the same converter that
+paper/README.md). Each paper preset is converted when it is asked for, by the same converter that
 reads the authors' checkpoints (`lpwm.reference.convert.config_from_hparams`), so the preset
 always means what the converter says that file means:
 
     lpwm train --preset paper/obj3d128 --data data/obj3d --out runs/obj3d
+
+    from lpwm.presets import get_preset
+    cfg = get_preset("tiny")
 
 What the JSON files do not hold (the number of steps, the warmup steps, where goals come from)
 is set on the command line; docs/reproduce.md gives it per dataset.
 """
 from __future__ import annotations
 
+import copy
 import json
+import typing
 from pathlib import Path
 
-from lpwm.config import ConfigError, LpwmConfig, register_preset
+from lpwm.config import ConfigError, LpwmConfig
+from lpwm.presets.builtin import BUILTIN_PRESETS
 
 PAPER_DIR = Path(__file__).resolve().parent / "paper"
 PREFIX = "paper/"
@@ -56,9 +66,19 @@ def paper_preset(name: str) -> LpwmConfig:
     return config_from_hparams(paper_hparams(stem), f"preset {PREFIX}{stem} ({PAPER_DIR / stem}.json)")
 
 
-def _factory(stem: str):
+def _factory(stem: str) -> typing.Callable[[], LpwmConfig]:
     return lambda: paper_preset(stem)
 
 
-for _file in paper_config_files():
-    register_preset(PREFIX + _file.stem, _factory(_file.stem))
+# every named configuration: name -> a function that makes it
+PRESETS: dict[str, typing.Callable[[], LpwmConfig]] = {
+    **BUILTIN_PRESETS,
+    **{PREFIX + f.stem: _factory(f.stem) for f in paper_config_files()},
+}
+
+
+def get_preset(name: str) -> LpwmConfig:
+    """A fresh, validated copy of the named preset (`PRESETS`). ConfigError lists the names."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
+    return copy.deepcopy(PRESETS[name]().validate())

@@ -73,7 +73,7 @@ def load_reference_weights(model: torch.nn.Module, ref: Mapping[str, torch.Tenso
 
 def load_reference_checkpoint(pth: str | Path, hparams: str | Path):
     """(model, config) from a reference checkpoint `.pth` and its `hparams.json`."""
-    from lpwm.world_model import build_model
+    from lpwm.models import build_model
     cfg = config_from_hparams_file(hparams)
     obj = load_torch_state_dict(pth, "reference checkpoint", ValueError)
     if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):

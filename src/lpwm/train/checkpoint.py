@@ -550,7 +550,7 @@ def load_model(path: str | Path, which: str = "last", device: str | torch.device
     path: a run folder or a checkpoint folder. Returns (model, LpwmConfig).
     """
     from lpwm.config import LpwmConfig
-    from lpwm.world_model import build_model
+    from lpwm.models import build_model
 
     ckpt = read_checkpoint(find_checkpoint(path, which), map_location=device, load_optimizer=False)
     try:

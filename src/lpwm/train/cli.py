@@ -17,7 +17,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from lpwm.config import ConfigError, LpwmConfig, apply_overrides, get_preset
+from lpwm.config import ConfigError, LpwmConfig, apply_overrides
+from lpwm.presets import get_preset
 
 EXAMPLES = """examples:
   lpwm train --preset tiny --data data/balls --out runs/tiny

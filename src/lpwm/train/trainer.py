@@ -125,7 +125,7 @@ class ModelUnavailableError(ImportError):
 
 def _build_model(cfg: LpwmConfig) -> nn.Module:
     try:
-        from lpwm.world_model import build_model
+        from lpwm.models import build_model
     except ModuleNotFoundError as e:
         if e.name == "lpwm.world_model":
             raise ModelUnavailableError("lpwm.world_model is not available in this "

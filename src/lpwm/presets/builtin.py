@@ -1,0 +1,107 @@
+"""The presets written in code: the LPWM and DLP sizes, the benchmark configuration and the DVAE
+baseline's (registered in `lpwm.presets.PRESETS`; the paper's per-dataset presets come from
+JSON files, `lpwm.presets.paper_preset`).
+"""
+from __future__ import annotations
+
+import typing
+
+from lpwm.config import (DataConfig, LossConfig, LpwmConfig, ModelConfig, ParticleConfig,
+                         TrainConfig, WorldConfig)
+
+
+def _tiny() -> LpwmConfig:
+    """Trains on a 2-core CPU in minutes: 32x32 frames, M=16 patch particles (8x8 patches),
+    L=6 rendered, 8-px glimpses, D=64, T=4 (clips of 5 frames). Pair it with
+    `lpwm data make balls-stochastic --size 32`."""
+    p = ParticleConfig(image_size=32, patch_size=8, n_particles=16, n_render=6, anchor_s=0.25,
+                       feat_dim=4, bg_feat_dim=4, obj_res_from_fc=4, obj_base_ch=16,
+                       obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16, mlp_hidden_dim=64,
+                       obj_ch_mult=(1, 2, 2), obj_ch_mult_prior=(1, 2), bg_ch_mult=(1, 1, 2, 2))
+    w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2)
+    return LpwmConfig(model=ModelConfig(particles=p, world=w),
+                      loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08),
+                      data=DataConfig(batch_size=8),
+                      train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200))
+
+
+def _single_image(cfg: LpwmConfig) -> LpwmConfig:
+    """The same particles as single-image DLPv3 (horizon 1: frames are independent images)."""
+    cfg.model.world.horizon = 1
+    cfg.data.batch_size = 16
+    return cfg
+
+
+def _tiny_dlp() -> LpwmConfig:
+    return _single_image(_tiny())
+
+
+def _small() -> LpwmConfig:
+    """64x64 frames, M=64 patch particles, L=12 rendered, D=128: a laptop-CPU hour or a GPU."""
+    cfg = _tiny()
+    p = cfg.model.particles
+    p.image_size, p.patch_size, p.n_particles, p.n_render = 64, 8, 64, 12
+    p.mlp_hidden_dim = 128
+    cfg.model.world.dim, cfg.model.world.ctx_heads, cfg.model.world.dyn_heads = 128, 4, 4
+    cfg.model.world.ctx_layers = 2
+    cfg.train.lr = 3e-4
+    return cfg
+
+
+def _small_dlp() -> LpwmConfig:
+    return _single_image(_small())
+
+
+def _bench_small() -> LpwmConfig:
+    """The project's benchmark configuration (benchmarks/, docs/performance.md; about 7.0M parameters)."""
+    p = ParticleConfig(image_size=64, patch_size=8, n_particles=64, n_render=16, anchor_s=0.25,
+                       feat_dim=4, bg_feat_dim=4, obj_res_from_fc=4, obj_ch_mult_prior=(1, 2),
+                       obj_ch_mult=(1, 2, 2), obj_base_ch=32, obj_final_cnn_ch=32,
+                       bg_res_from_fc=8, bg_ch_mult=(1, 1, 2, 2), bg_base_ch=32,
+                       bg_final_cnn_ch=32, mlp_hidden_dim=256, enc_layers=1, enc_heads=1)
+    w = WorldConfig(horizon=8, context_dim=7, dim=128, ctx_layers=2, ctx_heads=4, dyn_layers=2,
+                    dyn_heads=4, dropout=0.1)
+    return LpwmConfig(model=ModelConfig(particles=p, world=w),
+                      loss=LossConfig(recon="mse", beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08,
+                                      kl_balance=0.01),
+                      data=DataConfig(batch_size=4), train=TrainConfig(lr=8e-5))
+
+
+def _dvae_from(base: typing.Callable[[], LpwmConfig], feat_dim: int, base_ch: int,
+               ch_mult: tuple[int, ...]) -> LpwmConfig:
+    """The LPWM preset `base` with the DVAE's patch grid (`lpwm.baselines.dvae`): f =
+    patch_size, M = (H/f)^2 patches of `feat_dim` latents, a CNN of widths base_ch * ch_mult
+    (chosen so that the parameter count is close to the LPWM preset's, as the paper's
+    baseline)."""
+    from lpwm.baselines.dvae import check_dvae_config
+
+    cfg = base()
+    p = cfg.model.particles
+    cfg.model.kind = "dvae"
+    p.feat_dim, p.bg_base_ch, p.bg_ch_mult = feat_dim, base_ch, tuple(ch_mult)
+    p.n_particles = (p.image_size // p.patch_size) ** 2
+    check_dvae_config(p)
+    return cfg
+
+
+def _dvae_tiny() -> LpwmConfig:
+    """Next to "tiny" (1.0M parameters): 64x64, f = 8 (M = 64 patches), d_p = 16, D = 64;
+    0.9M parameters."""
+    return _dvae_from(_tiny, 16, 32, (1, 1, 2, 2))
+
+
+def _dvae_small() -> LpwmConfig:
+    """Next to "bench-small" (7.0M parameters): 64x64, f = 8 (M = 64 patches), d_p = 32,
+    D = 128; 6.6M parameters."""
+    return _dvae_from(_bench_small, 32, 64, (1, 2, 2, 4))
+
+
+BUILTIN_PRESETS: dict[str, typing.Callable[[], LpwmConfig]] = {
+    "tiny": _tiny,
+    "tiny-dlp": _tiny_dlp,
+    "small": _small,
+    "small-dlp": _small_dlp,
+    "bench-small": _bench_small,
+    "dvae-tiny": _dvae_tiny,
+    "dvae-small": _dvae_small,
+}
