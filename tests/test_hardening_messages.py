@@ -258,7 +258,7 @@ def test_generate_refuses_a_runaway_horizon_before_loading_anything(tmp_path, ca
 
 
 def test_generate_estimates_the_video_size(micro, tmp_path, capsys, monkeypatch):
-    import lpwm.eval_cli as eval_cli
+    import lpwm.eval.cli as eval_cli
     from lpwm.eval.generate import video_bytes
 
     run, data = micro
@@ -321,10 +321,10 @@ def test_a_full_disk_while_writing_a_video_or_report_is_one_line(micro, tmp_path
                                                                   monkeypatch):
     import errno
 
-    import lpwm.train.checkpoint as ck
+    import lpwm.utils
 
     run, data = micro
-    real = ck.atomic_write_bytes
+    real = lpwm.utils.atomic_write_bytes
 
     def full(path, data_bytes):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))

@@ -11,7 +11,7 @@ _REGISTRARS = [
     ("lpwm.reference.cli", "register"),
     ("lpwm.train.cli", "register"),
     ("lpwm.policy.cli", "register"),
-    ("lpwm.eval_cli", "register"),
+    ("lpwm.eval.cli", "register"),
     ("lpwm.demo", "register"),
 ]
 

@@ -47,6 +47,7 @@ from lpwm.nn.transformer import KVCache
 from lpwm.objective import _frame_weights, kl_gauss, reconstruction_error
 from lpwm.rollout import rollout_lengths
 from lpwm.world_model import WorldModel
+from lpwm.utils import sample_gauss
 
 
 def check_dvae_config(p: ParticleConfig, prefix: str = "model.particles") -> int:
@@ -159,10 +160,6 @@ class PatchDynamicsModule(LatentDynamicsBase):
         return PatchDynamicsOut(z + mu if self.predict_delta else mu, logvar)
 
 
-def _sample(mu: torch.Tensor, logvar: torch.Tensor, deterministic: bool) -> torch.Tensor:
-    return mu if deterministic else mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
-
-
 class DVAEWorldModel(nn.Module):
     """The DVAE world model (module docstring): ``forward``, ``compute_loss`` and ``rollout``
     with the signatures of `lpwm.world_model.WorldModel`."""
@@ -187,7 +184,7 @@ class DVAEWorldModel(nn.Module):
         b, f = x.shape[:2]
         h = self.encoder(x.flatten(0, 1)).flatten(2).transpose(1, 2)  # [B*F, M, 2 d_p]
         mu, logvar = h.reshape(b, f, *h.shape[1:]).chunk(2, dim=-1)
-        return PatchEncoding(mu, logvar, _sample(mu, logvar, deterministic))
+        return PatchEncoding(mu, logvar, sample_gauss(mu, logvar, deterministic))
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """z [B, F, M, d_p] -> images [B, F, C, H, W] (sigmoid)."""
@@ -212,7 +209,7 @@ class DVAEWorldModel(nn.Module):
         rec = self.decode(post.z)
         goal_proj = self.goal_projection(goal) if goal is not None else None
         ctx = self.context(post.z, actions=actions, lang=lang, goal_proj=goal_proj)
-        z_ctx = _sample(ctx.post_mu, ctx.post_logvar, deterministic)
+        z_ctx = sample_gauss(ctx.post_mu, ctx.post_logvar, deterministic)
         t = x.shape[1] - 1
         dyn = self.dynamics(post.z[:, :t], z_ctx[:, 1:])
         return DVAEOutput(post, rec, ctx, dyn, z_ctx, goal_proj)
@@ -261,19 +258,19 @@ class DVAEWorldModel(nn.Module):
             return self.context(z[:, lo:hi], actions=a, lang=lang, goal_proj=goal_proj)
 
         c0 = latent_actions(gt, 0, cond)
-        z_ctx = _sample(c0.post_mu, c0.post_logvar, deterministic)[:, 1:cond]
+        z_ctx = sample_gauss(c0.post_mu, c0.post_logvar, deterministic)[:, 1:cond]
         if mode == "latent_action":
             for n in range(cond - 1, n_total - 1):
                 c = latent_actions(gt, max(0, n + 1 - T), n + 2)
-                z_ctx = torch.cat([z_ctx, _sample(c.post_mu[:, -1:], c.post_logvar[:, -1:],
-                                                  deterministic)], 1)
+                z_new = sample_gauss(c.post_mu[:, -1:], c.post_logvar[:, -1:], deterministic)
+                z_ctx = torch.cat([z_ctx, z_new], 1)
         z = gt[:, :cond]
         for n in range(cond - 1, n_total - 1):
             lo = max(0, n + 1 - T)
             if mode == "policy":
                 c = latent_actions(z, lo, n + 1)
-                z_ctx = torch.cat([z_ctx, _sample(c.prior_mu[:, -1:], c.prior_logvar[:, -1:],
-                                                  deterministic)], 1)
+                z_new = sample_gauss(c.prior_mu[:, -1:], c.prior_logvar[:, -1:], deterministic)
+                z_ctx = torch.cat([z_ctx, z_new], 1)
             z = torch.cat([z, self.dynamics(z[:, lo:n + 1], z_ctx[:, lo:n + 1]).mu[:, -1:]], 1)
         return PatchRollout(self.decode(z), z, z_ctx, goal_proj)
 

@@ -5,4 +5,5 @@
 - `lpwm.eval.generate`: rollout videos with ground-truth, latent-action and sampled panels;
   `lpwm generate`.
 - `lpwm.eval.loading`: a checkpoint (or run folder) -> (model, config).
+- `lpwm.eval.cli`: the commands `lpwm eval`, `lpwm generate`, `lpwm viz` and `lpwm report`.
 """

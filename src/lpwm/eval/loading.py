@@ -11,19 +11,7 @@ from typing import Tuple
 import torch
 
 from lpwm.config import LpwmConfig
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    """"auto" -> cuda when available, else cpu; anything else as torch spells it."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as e:
-        raise ValueError(f"--device {name!r}: {e}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name}: CUDA is not available on this machine")
-    return device
+from lpwm.utils import resolve_device
 
 
 def load_checkpoint_model(path, which: str = "last", device: str | torch.device = "cpu"

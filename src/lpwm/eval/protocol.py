@@ -411,7 +411,7 @@ def save_results(results: dict, path) -> Path:
     """Write the results as JSON (atomically)."""
     import json
 
-    from lpwm.train.checkpoint import atomic_write_json
+    from lpwm.utils import atomic_write_json
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

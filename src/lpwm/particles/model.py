@@ -20,6 +20,7 @@ from lpwm.particles.attention import ParticleAttentionEncoder
 from lpwm.particles.encoder import (AppearanceEncoder, AttributeEncoder, BackgroundEncoder,
                                     KeypointProposals, background_mask)
 from lpwm.particles.spatial import patch_centers
+from lpwm.utils import sample_gauss
 
 
 def logit(p: float) -> float:
@@ -94,12 +95,6 @@ class ParticleEncoding:
                                             else None) for f in fields(self)})
 
 
-def _sample(mu: torch.Tensor, logvar: torch.Tensor, deterministic: bool) -> torch.Tensor:
-    if deterministic:
-        return mu
-    return mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
-
-
 class ParticleEncoder(nn.Module):
     """Frames [N, C, H, W] -> ParticleEncoding (reference `DLPEncoder` minus the context)."""
 
@@ -138,9 +133,9 @@ class ParticleEncoder(nn.Module):
             enc_idx = top
             per = {k: gather_particles(t, top) for k, t in per.items()}
             top = torch.arange(n_render, device=x.device).expand(x.shape[0], -1)
-        z_offset = _sample(per["offset_mu"], per["offset_logvar"], deterministic)
+        z_offset = sample_gauss(per["offset_mu"], per["offset_logvar"], deterministic)
         z_pos = per["anchor"] + z_offset
-        z_scale = _sample(per["scale_mu"], per["scale_logvar"], deterministic)
+        z_scale = sample_gauss(per["scale_mu"], per["scale_logvar"], deterministic)
         if deterministic:
             z_transp = per["transp_a"] / (per["transp_a"] + per["transp_b"])
         else:
@@ -158,7 +153,7 @@ class ParticleEncoder(nn.Module):
         score = per["V"] / 15.0 - 1.0
         att = self.particle_inter_enc(x, z_pos, z_scale, feat_hat, z_transp, score,
                                       self.origins if self.keep_all else None, bg_enc_mu, n_frames)
-        z_depth = _sample(att["depth_mu"], att["depth_logvar"], deterministic)
+        z_depth = sample_gauss(att["depth_mu"], att["depth_logvar"], deterministic)
         feat_mu = feat_hat + att["feat_delta"]
         bg_mu = bg_enc_mu + att["bg_delta"]
         return ParticleEncoding(
@@ -168,7 +163,8 @@ class ParticleEncoder(nn.Module):
             depth_mu=att["depth_mu"], depth_logvar=att["depth_logvar"], z_depth=z_depth,
             transp_a=per["transp_a"], transp_b=per["transp_b"], z_transp=z_transp,
             feat_glimpse_mu=feat_hat, feat_mu=feat_mu, feat_logvar=att["feat_logvar"],
-            z_feat=_sample(feat_mu, att["feat_logvar"], deterministic), bg_enc_mu=bg_enc_mu,
-            bg_mu=bg_mu, bg_logvar=att["bg_logvar"], z_bg=_sample(bg_mu, att["bg_logvar"], deterministic),
+            z_feat=sample_gauss(feat_mu, att["feat_logvar"], deterministic), bg_enc_mu=bg_enc_mu,
+            bg_mu=bg_mu, bg_logvar=att["bg_logvar"],
+            z_bg=sample_gauss(bg_mu, att["bg_logvar"], deterministic),
             V_parts=per["V_parts"], V=per["V"][..., 0], bg_enc_mask=mask, render_idx=top,
             enc_idx=enc_idx, attr_glimpses=attr["glimpses"], app_glimpses=app_gl)

@@ -273,10 +273,10 @@ def _env_kwargs(items: list[str]) -> dict:
 
 def build_policy(args):
     """(policy object or "random", description dict) for `lpwm policy eval`."""
-    from lpwm.policy.loop import resolve_device
     from lpwm.policy.store import read_policy_meta
+    from lpwm.utils import resolve_device
 
-    device = resolve_device(args.device)
+    device = resolve_device(args.device, "--device")
     if args.baseline in ("random", "expert"):
         desc = {"kind": args.baseline}
         if args.policy is not None:
@@ -345,9 +345,9 @@ def run_diagnose(args) -> int:
     from lpwm.policy.diagnose import diagnose
     from lpwm.policy.gcbc import GCBCPolicy
     from lpwm.policy.evaluate import write_report
-    from lpwm.policy.loop import resolve_device
     from lpwm.policy.mapping import load_lpwm_policy, load_particle_mapping
     from lpwm.policy.store import read_policy_meta
+    from lpwm.utils import resolve_device
 
     _setup(args)
     if not args.data.is_dir():
@@ -356,7 +356,7 @@ def run_diagnose(args) -> int:
     if meta["kind"] != "lpwm":
         raise ValueError(f"{args.policy} holds a {meta['kind']!r} policy; diagnose needs an lpwm "
                          "policy (`lpwm policy train`)")
-    device = resolve_device(args.device)
+    device = resolve_device(args.device, "--device")
     world, mapping, _ = load_lpwm_policy(args.policy, device)
     probe = load_particle_mapping(args.policy, device) if "particle_mapping" in meta else None
     gcbc = GCBCPolicy.load(args.gcbc, device).net if args.gcbc else None

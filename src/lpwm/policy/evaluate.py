@@ -234,7 +234,7 @@ def summarize(records: list[dict], env_name: str, episodes: int, seeds: list, po
 
 def write_report(report: dict, path: str | Path) -> Path:
     """Write the report as JSON (atomically)."""
-    from lpwm.train.checkpoint import atomic_write_json
+    from lpwm.utils import atomic_write_json
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -22,9 +22,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from lpwm.nn.cnn import ConvBlock
-from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
+from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step
 from lpwm.policy.pairs import goal_images_of
 from lpwm.policy.store import check_new_folder, load_policy, save_policy
+from lpwm.utils import resolve_device
 
 
 @dataclass

@@ -40,10 +40,11 @@ from typing import Optional
 import torch
 
 from lpwm.nn.goal_attention import GoalAttentionStack
-from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
+from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step
 from lpwm.policy.mapping import lpwm_policy_from
 from lpwm.policy.pairs_cache import cached_pairs
 from lpwm.policy.store import check_new_folder, load_policy, save_policy
+from lpwm.utils import resolve_device
 
 
 def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor,

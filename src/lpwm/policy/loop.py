@@ -12,16 +12,6 @@ import torch
 from lpwm.progress import progress_bar
 
 
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """"auto" -> cuda when available, else cpu; anything else is passed to torch.device."""
-    if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} asked for, but CUDA is not available here")
-    return dev
-
-
 def action_errors(pred: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> torch.Tensor:
     """Per-sample action errors [...] of pred, target [..., A] (broadcast): kind "l1" (the
     paper's ||a - a_hat||_1) or "mse", both summed over A."""

@@ -32,10 +32,11 @@ from torch import nn
 
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.transformer import Attention, Mlp
-from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step, resolve_device
+from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step
 from lpwm.policy.pairs import STATE_DIM
 from lpwm.policy.pairs_cache import cached_pairs
 from lpwm.policy.store import PolicyError, check_new_folder, load_policy, save_policy
+from lpwm.utils import resolve_device
 
 
 # ------------------------------------------------------------------------------------- network

@@ -22,8 +22,7 @@ import torch
 from safetensors.torch import save as save_safetensors
 
 from lpwm.safety import get_field, path_inside, read_json_file, safetensors_from_bytes
-
-from lpwm.train.checkpoint import atomic_write_bytes, atomic_write_json
+from lpwm.utils import atomic_write_bytes, atomic_write_json
 
 FORMAT = "lpwm-policy"
 VERSION = 1

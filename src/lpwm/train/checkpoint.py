@@ -27,7 +27,6 @@ import os
 import random
 import secrets
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +38,8 @@ from safetensors.torch import save_file
 
 from lpwm.safety import (get_field, load_safetensors, os_error_message, path_inside,
                          read_json_file)
+
+from lpwm.utils import atomic_write_json, fsync_dir
 
 FORMAT = 1
 MODEL_FILE = "model.safetensors"
@@ -61,40 +62,6 @@ class CheckpointWriteError(OSError):
 
 # ---------------------------------------------------------------------------------------------
 # atomic files
-
-
-def fsync_dir(path: str | Path) -> None:
-    """Make a rename or file creation inside `path` durable (no-op where unsupported)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Replace `path` with `data` so that readers see the old or the new content, never a mix."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
-
-
-def atomic_write_json(path: str | Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
 def _fsync_file(path: Path) -> None:

@@ -17,6 +17,8 @@ from typing import Any, Mapping
 import torch
 import torch.distributed as dist
 
+from lpwm.utils import resolve_device
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -56,42 +58,13 @@ def dist_info_from_env(env: Mapping[str, str] | None = None) -> DistInfo:
     return info
 
 
-def resolve_device(spec: str, info: DistInfo) -> torch.device:
-    """Turn `train.device` ("auto", "cpu", "cuda", "cuda:N") into this process's device.
-
-    Under torchrun "auto" and "cuda" mean the GPU numbered LOCAL_RANK on this node.
-    """
-    spec = spec.strip().lower()
-    if spec == "auto":
-        spec = "cuda" if torch.cuda.is_available() else "cpu"
-    if spec == "cpu":
-        return torch.device("cpu")
-    if not spec.startswith("cuda"):
-        raise ValueError(f"train.device={spec!r}: expected 'auto', 'cpu', 'cuda' or 'cuda:N'")
-    if not torch.cuda.is_available():
-        raise ValueError(f"train.device={spec!r} but this PyTorch sees no CUDA device; "
-                         "use train.device=cpu")
-    if spec == "cuda":
-        index = info.local_rank
-    else:
-        try:
-            index = int(spec.split(":", 1)[1])
-        except ValueError:
-            raise ValueError(f"train.device={spec!r}: expected 'cuda:N'") from None
-        if info.distributed:
-            raise ValueError(f"train.device={spec!r} names one GPU, but torchrun started "
-                             f"{info.world_size} processes; use train.device=cuda (one GPU "
-                             "per process, chosen by LOCAL_RANK)")
-    if index >= torch.cuda.device_count():
-        raise ValueError(f"CUDA device {index} requested but only {torch.cuda.device_count()} "
-                         "visible (check CUDA_VISIBLE_DEVICES and --nproc_per_node)")
-    return torch.device("cuda", index)
-
-
 def setup_distributed(device_spec: str) -> tuple[DistInfo, torch.device]:
-    """Resolve the device and, under torchrun, join the process group (idempotent)."""
+    """Resolve the device (`lpwm.utils.resolve_device`: under torchrun "auto" and "cuda" mean
+    the GPU numbered LOCAL_RANK on this node) and, under torchrun, join the process group
+    (idempotent)."""
     info = dist_info_from_env()
-    device = resolve_device(device_spec, info)
+    device = resolve_device(device_spec, "train.device", local_rank=info.local_rank,
+                            world_size=info.world_size)
     if device.type == "cuda":
         torch.cuda.set_device(device)
     if info.distributed and not dist.is_initialized():

@@ -31,7 +31,8 @@ import lpwm
 from lpwm.config import ConfigError, LpwmConfig
 from lpwm.safety import LOCK_FILE, FolderBusyError, FolderLock, os_error_message
 from lpwm.train import distributed as dist_utils
-from lpwm.train.checkpoint import CheckpointError, CheckpointManager, atomic_write_json
+from lpwm.train.checkpoint import CheckpointError, CheckpointManager
+from lpwm.utils import atomic_write_json
 
 RUN_FORMAT = "lpwm-run"
 RUN_FILE = "run.json"

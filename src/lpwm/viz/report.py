@@ -29,7 +29,7 @@ from typing import Optional
 
 from lpwm.safety import (OutputError, UnsafeInputError, check_writable, get_field,
                          os_error_message, read_json_file, read_jsonl)
-from lpwm.train.checkpoint import atomic_write_bytes
+from lpwm.utils import atomic_write_bytes
 from lpwm.viz.svg import line_chart
 
 SKIP_KEYS = {"kind", "step", "time", "lr", "epoch", "warmup", "steps_per_s", "samples_per_s"}

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from lpwm.safety import check_writable
-from lpwm.utils import wrap
+from lpwm.utils import resolve_device, wrap
 
 CKPT_HELP = "a run folder (its checkpoint chosen by --which) or a checkpoint folder"
 MAX_FRAMES = 1000  # `lpwm generate` refuses longer videos without --force
@@ -125,7 +125,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_eval(args: argparse.Namespace) -> int:
     """`lpwm eval`: evaluate, print the table, write the JSON."""
-    from lpwm.eval.loading import checkpoint_info, load_checkpoint_model, resolve_device
+    from lpwm.eval.loading import checkpoint_info, load_checkpoint_model
     from lpwm.eval.protocol import EvalSettings, evaluate, format_table, save_results
 
     if not args.data.is_dir():
@@ -249,7 +249,7 @@ def _generation_inputs(args, model, cfg, device):
 def run_generate(args: argparse.Namespace) -> int:
     """`lpwm generate`: roll out and write the video."""
     from lpwm.eval.generate import rollout_video, write_video
-    from lpwm.eval.loading import load_checkpoint_model, resolve_device
+    from lpwm.eval.loading import load_checkpoint_model
 
     if args.out.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"--out {args.out}: the video must end in .mp4 or .gif")
@@ -333,7 +333,7 @@ def viz_frames(data: Path, split: str, cfg, episode: int, count: int):
 
 def run_viz(args: argparse.Namespace) -> int:
     """`lpwm viz`: the decomposition picture."""
-    from lpwm.eval.loading import load_checkpoint_model, resolve_device
+    from lpwm.eval.loading import load_checkpoint_model
     from lpwm.viz.decompose import decompose, decomposition_grid
     from lpwm.viz.draw import save_png
 
