@@ -24,6 +24,21 @@ def test_registry_names_and_lazy_imports():
     assert out.strip() == "False"
 
 
+
+def test_missing_simulator_is_named_and_a_missing_lpwm_module_is_not_hidden(monkeypatch):
+    def fails_with(name):
+        def import_module(mod):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return import_module
+
+    monkeypatch.setattr(generators.importlib, "import_module", fails_with("mujoco"))
+    with pytest.raises(ValueError, match=r"generator 'obj3d' needs the package 'mujoco'"):
+        generators.get("obj3d")
+    monkeypatch.setattr(generators.importlib, "import_module",
+                        fails_with("lpwm.data.generators.obj3d"))
+    with pytest.raises(ModuleNotFoundError, match="lpwm.data.generators.obj3d"):
+        generators.get("obj3d")
+
 def test_balls_deterministic_by_seed():
     a = balls.tiny_episodes(3, 10, 32, seed=5)
     b = balls.tiny_episodes(4, 10, 32, seed=5)  # episode i does not depend on how many are made

@@ -1,6 +1,7 @@
 """The training product: DDP on CPU, exact resume (also after SIGKILL), the NaN guard,
-atomic checkpoints and the `lpwm train` command. Models and data are the stand-ins of
-tests/train_standin.py (the real model is built elsewhere)."""
+atomic checkpoints and the `lpwm train` command. The trainer's mechanics run on the small
+stand-in model and data of tests/train_standin.py (fast, and with the same RNG use as a VAE);
+`lpwm train` itself trains the real model on a generated dataset."""
 from __future__ import annotations
 
 import json
@@ -309,13 +310,9 @@ def test_cli_help_and_bad_arguments(tmp_path, capsys):
     assert (out / "notes.txt").read_text() == "mine"
 
 
-def test_cli_train_then_resume_on_a_real_dataset(tmp_path, capsys, monkeypatch):
+def test_cli_train_then_resume_on_a_real_dataset(tmp_path, capsys):
     from lpwm.data.generators.balls import tiny_dataset
 
-    import lpwm.models
-
-    monkeypatch.setattr(lpwm.models, "build_model",  # the stand-in behind the trainer's model
-                        lambda model_cfg: StandInModel(image=model_cfg.particles.image_size))
     data = tiny_dataset(tmp_path / "data", episodes=10, frames=6, image_size=16)
     run = tmp_path / "run"
     sets = ["model.particles.image_size=16", "model.particles.n_particles=4",

@@ -1,6 +1,8 @@
 """lpwm.utils: device names, the Gaussian sampler, atomic files, help text."""
 import json
 import math
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -63,3 +65,13 @@ def test_wrap_keeps_words_within_88_columns():
     text = " ".join(["word"] * 60)
     lines = wrap(text).split("\n")
     assert all(len(line) <= 88 for line in lines) and " ".join(lines) == text
+
+
+def test_the_command_line_builds_its_help_without_torch():
+    """`lpwm --help` stays fast: lpwm.utils (used by the commands' modules) loads torch only
+    inside the helpers that need it."""
+    code = ("import sys, lpwm.cli, lpwm.utils; lpwm.cli.build_parser(); "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

@@ -2,31 +2,25 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
-# (module, function) pairs; each function takes the sub-parsers object and adds its commands.
-_REGISTRARS = [
-    ("lpwm.data.cli", "register"),
-    ("lpwm.reference.cli", "register"),
-    ("lpwm.train.cli", "register"),
-    ("lpwm.policy.cli", "register"),
-    ("lpwm.eval.cli", "register"),
-    ("lpwm.demo", "register"),
-]
+from lpwm import demo
+from lpwm.data import cli as data_cli
+from lpwm.eval import cli as eval_cli
+from lpwm.policy import cli as policy_cli
+from lpwm.reference import cli as reference_cli
+from lpwm.train import cli as train_cli
+
+# each adds its commands to the sub-parsers object, in this order in `lpwm --help`
+_REGISTRARS = (data_cli.register, reference_cli.register, train_cli.register,
+               policy_cli.register, eval_cli.register, demo.register)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lpwm", description="Latent Particle World Models")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for mod_name, fn_name in _REGISTRARS:
-        try:
-            mod = importlib.import_module(mod_name)
-        except ModuleNotFoundError as e:
-            if e.name == mod_name:
-                continue  # that part of the library is not installed yet
-            raise
-        getattr(mod, fn_name)(sub)
+    for register in _REGISTRARS:
+        register(sub)
     return parser
 
 

@@ -5,6 +5,9 @@
 - `atomic_write_bytes`, `atomic_write_json`, `fsync_dir`: files replaced so that a reader (or a
   crash) sees the old or the new content, never a mix;
 - `wrap`: a command's help description wrapped for the terminal.
+
+torch is imported by the helpers that use it, when they run, so that the command line can build
+its help from modules that import this one without loading torch.
 """
 from __future__ import annotations
 
@@ -13,9 +16,10 @@ import os
 import tempfile
 import textwrap
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
-import torch
+if TYPE_CHECKING:
+    import torch
 
 # ---------------------------------------------------------------------------------------------
 # devices
@@ -32,6 +36,8 @@ def resolve_device(spec: str | torch.device = "auto", what: str = "device",
     the name, when CUDA is asked for but absent, when the GPU index is not visible, or when
     one GPU is named for `world_size` > 1 processes.
     """
+    import torch
+
     text = str(spec).strip().lower()
     if text == "auto":
         text = "cuda" if torch.cuda.is_available() else "cpu"
@@ -68,7 +74,11 @@ def resolve_device(spec: str | torch.device = "auto", what: str = "device",
 def sample_gauss(mu: torch.Tensor, logvar: torch.Tensor, deterministic: bool) -> torch.Tensor:
     """mu + eps * exp(logvar / 2), eps ~ N(0, I) of mu's shape; mu itself when deterministic
     (the paper's reparameterisation, Appendix "Encoder"). Any shape; mu and logvar match."""
-    return mu if deterministic else mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+    if deterministic:
+        return mu
+    import torch
+
+    return mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 import torch
 
+from lpwm.conditioning.helpers import condition_inputs
 from lpwm.metrics.image import psnr, ssim, summarize
 
 RESULTS_FORMAT = 1  # results JSON files carry {"lpwm_eval": RESULTS_FORMAT}
@@ -124,59 +125,17 @@ def _repeat(t, k: int):
     return t.repeat(k, *([1] * (t.dim() - 1)))
 
 
-def _condition_inputs():
-    """`lpwm.conditioning.condition_inputs`, or None where that module is not installed."""
-    try:
-        from lpwm.conditioning import condition_inputs
-    except ModuleNotFoundError as e:
-        if e.name == "lpwm.conditioning":
-            return None
-        raise
-    return condition_inputs
-
-
 def model_inputs(model, batch, device: torch.device, actions=None, instruction=None,
                  goal=None) -> ModelInputs:
     """A `lpwm.types.Batch` -> `ModelInputs` for `model`, with views folded as in training.
 
     actions ([F, A] or [B, F, A]), instruction (str) and goal (an image) replace the data's own.
     Uses `lpwm.conditioning.condition_inputs` (instructions through the model's text encoder,
-    language padding masks) when that module is installed; otherwise folds the batch itself
-    and refuses instructions. Conditioning the model needs but nobody gives is a ValueError.
+    language padding masks). Conditioning the model needs but nobody gives is a ValueError.
     """
     batch = batch.to(device)
-    build = _condition_inputs()
-    if build is not None:
-        ci = build(model, batch, actions=actions, instruction=instruction, goal=goal)
-        return ModelInputs(ci.clip, ci.actions, ci.lang, ci.goal, model.cfg.particles.n_views)
-    if instruction is not None:
-        raise ValueError("instructions need the text encoders of lpwm.conditioning, which is not "
-                         "part of this installation")
-    w = model.cfg.world
-    x = batch.images().transpose(1, 2).flatten(0, 1)  # [B*V, F, 3, H, W]
-    v = batch.frames.shape[2]
-    out = ModelInputs(x, views=v)
-    acts = batch.actions if actions is None else torch.as_tensor(actions, device=device)
-    if w.action_dim:
-        if acts is None:
-            raise ValueError("the model is action-conditioned and the data carries no actions")
-        acts = acts.float()
-        acts = acts[None].expand(batch.frames.shape[0], -1, -1) if acts.dim() == 2 else acts
-        out.actions = acts.repeat_interleave(v, 0) if v > 1 else acts
-    if w.language_dim:
-        if batch.text_embed is None:
-            raise ValueError("the model is language-conditioned and the data carries no text_embed")
-        out.lang = batch.text_embed.float()
-    if w.goal_condition:
-        if goal is not None:  # one image for every clip: uint8 [H, W, 3] or float [3, H, W]
-            g = torch.as_tensor(np.asarray(goal), device=device)
-            g = g.permute(2, 0, 1).float() / 255.0 if g.dtype == torch.uint8 else g.float()
-            out.goal = g.reshape(1, *x.shape[2:]).expand(x.shape[0], -1, -1, -1)
-        elif batch.goal is None:
-            raise ValueError("the model is goal-conditioned and the data carries no goal image")
-        else:
-            out.goal = batch.goal_images().flatten(0, 1)
-    return out
+    ci = condition_inputs(model, batch, actions=actions, instruction=instruction, goal=goal)
+    return ModelInputs(ci.clip, ci.actions, ci.lang, ci.goal, model.cfg.particles.n_views)
 
 
 # ------------------------------------------------------------------------------- test clips

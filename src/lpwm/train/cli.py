@@ -143,7 +143,7 @@ def _resume_position(run: Path, steps: int | None) -> tuple[int, int]:
 def run_train(args: argparse.Namespace) -> int:
     """Entry point of `lpwm train` (returns the exit code)."""
     from lpwm.train.distributed import dist_info_from_env, shutdown_distributed
-    from lpwm.train.trainer import ModelUnavailableError, NonFiniteLossError, Trainer
+    from lpwm.train.trainer import NonFiniteLossError, Trainer
 
     _check_args(args)
     options = {"progress": not args.no_progress, "deterministic": args.deterministic}
@@ -176,9 +176,6 @@ def run_train(args: argparse.Namespace) -> int:
         together = True
         print(f"lpwm train: {e}", file=sys.stderr)
         return 3
-    except ModelUnavailableError as e:
-        print(f"lpwm train: error: {e}", file=sys.stderr)
-        return 2
     finally:
         shutdown_distributed(wait=together)
     if main:

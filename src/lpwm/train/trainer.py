@@ -119,18 +119,9 @@ def _make_deterministic() -> None:
     torch.backends.cudnn.deterministic = True
 
 
-class ModelUnavailableError(ImportError):
-    """lpwm.world_model (build_model) is not part of this installation."""
-
-
 def _build_model(cfg: LpwmConfig) -> nn.Module:
-    try:
-        from lpwm.models import build_model
-    except ModuleNotFoundError as e:
-        if e.name == "lpwm.world_model":
-            raise ModelUnavailableError("lpwm.world_model is not available in this "
-                                        "installation; pass a model to Trainer(model=...)") from e
-        raise
+    from lpwm.models import build_model  # the model classes load only when a trainer builds one
+
     return build_model(cfg.model)
 
 

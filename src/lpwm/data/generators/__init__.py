@@ -59,8 +59,8 @@ def get(name: str) -> Callable:
     try:
         mod = importlib.import_module(mod_name)
     except ModuleNotFoundError as e:
-        if e.name == mod_name:
-            raise ValueError(f"generator {name!r}: module {mod_name} is not installed in this lpwm") from None
+        if (e.name or "lpwm").split(".")[0] == "lpwm":
+            raise  # a part of lpwm itself is missing: a broken installation, not a choice
         raise ValueError(f"generator {name!r} needs the package {e.name!r}, which is not installed "
                          "(the simulators come with `pip install lpwm[sim]`)") from None
     presets = _REGISTRY[name][1]
