@@ -15,6 +15,7 @@ import torch
 
 from lpwm.cli import main as lpwm_main
 from lpwm.policy.controller import ControllerConfig, LPWMController, particle_goal_distance
+from lpwm.policy.config import GCBCTrainConfig, MappingTrainConfig
 from lpwm.policy.gcbc import GCBCPolicy, train_gcbc
 from lpwm.policy.mapping import (MappingConfig, MappingNetwork, load_lpwm_policy,
                                  load_particle_mapping, train_mapping)
@@ -101,11 +102,11 @@ def test_world_model_checks():
 def test_latent_action_pairs_and_train_mapping(dataset, tmp_path):
     world, cfg = micro_world()
     pairs = latent_action_pairs(world, dataset, "train", progress=False)
-    assert pairs["z"].shape[1:] == (17, 7) and pairs["actions"].shape[1] == 2
-    assert len(pairs["z"]) == len(pairs["actions"])
+    assert pairs.z.shape[1:] == (17, 7) and pairs.actions.shape[1] == 2
+    assert len(pairs.z) == len(pairs.actions)
     out = tmp_path / "pol"
-    r = train_mapping(world, cfg, dataset, out, steps=6, batch_size=8, ckpt_every=3,
-                      mapping={"dim": 32, "heads": 2}, progress=False)
+    r = train_mapping(world, cfg, dataset, out, MappingTrainConfig(
+        steps=6, batch_size=8, ckpt_every=3, dim=32, heads=2, progress=False))
     assert r.steps == 6 and r.val_loss is not None and len(r.history) == 2
     w2, net, meta = load_lpwm_policy(out)
     assert meta["kind"] == "lpwm" and meta["train"]["step"] == 6 and meta["mapping"]["n_tokens"] == 17
@@ -116,7 +117,7 @@ def test_latent_action_pairs_and_train_mapping(dataset, tmp_path):
     for k, v in world.state_dict().items():
         torch.testing.assert_close(w2.state_dict()[k], v)
     with pytest.raises(PolicyError, match="already holds a policy"):
-        train_mapping(world, cfg, dataset, out, steps=1, progress=False)
+        train_mapping(world, cfg, dataset, out, MappingTrainConfig(steps=1, progress=False))
 
 
 def test_policy_latent_pairs_are_the_priors_of_the_same_transitions(dataset):
@@ -125,12 +126,12 @@ def test_policy_latent_pairs_are_the_priors_of_the_same_transitions(dataset):
     world, _ = micro_world()
     inv = latent_action_pairs(world, dataset, "val", progress=False)
     pol = latent_action_pairs(world, dataset, "val", progress=False, latents="policy")
-    assert pol["z"].shape == inv["z"].shape
-    torch.testing.assert_close(pol["actions"], inv["actions"])
-    assert not torch.allclose(pol["z"], inv["z"])
+    assert pol.z.shape == inv.z.shape
+    torch.testing.assert_close(pol.actions, inv.actions)
+    assert not torch.allclose(pol.z, inv.z)
     both = latent_action_pairs(world, dataset, "val", progress=False, latents="both")
-    torch.testing.assert_close(both["z"], inv["z"])
-    torch.testing.assert_close(both["z_policy"], pol["z"])
+    torch.testing.assert_close(both.z, inv.z)
+    torch.testing.assert_close(both.z_policy, pol.z)
     with pytest.raises(ValueError, match="latents"):
         latent_action_pairs(world, dataset, "val", progress=False, latents="prior")
 
@@ -142,15 +143,15 @@ def test_particle_changes_follow_the_pairs(dataset):
     plain = latent_action_pairs(world, dataset, "val", progress=False, latents="both")
     pairs = latent_action_pairs(world, dataset, "val", progress=False, latents="both", particles=True)
     for k in ("z", "z_policy", "actions"):
-        torch.testing.assert_close(pairs[k], plain[k])
-    assert pairs["particles"].shape == (len(plain["z"]), 16, 6)
+        torch.testing.assert_close(getattr(pairs, k), getattr(plain, k))
+    assert pairs.particles.shape == (len(plain.z), 16, 6)
     # the val episode's first window starts at frame 0: its pairs are the transitions 0->1, 1->2, 2->3
     from lpwm.data.dataset import EpisodeDataset
 
     item = EpisodeDataset(dataset, "val")[0]
     st = encode_states(world, images_of(item["frames"][None], "cpu"))
     want = particle_changes(st["z_pos"][:, :4], st["z_transp"][:, :4])[0]  # [3, M, 6]
-    torch.testing.assert_close(pairs["particles"][:3], want)
+    torch.testing.assert_close(pairs.particles[:3], want)
     torch.testing.assert_close(want[1, :, 2:4], st["z_pos"][0, 2] - st["z_pos"][0, 1])
 
 
@@ -165,9 +166,10 @@ def test_pair_memory_estimate_counts_what_is_returned(dataset):
 
 def test_particle_probe_reports_without_changing_the_mapping(dataset, tmp_path):
     world, cfg = micro_world()
-    kw = dict(steps=4, batch_size=8, ckpt_every=4, mapping={"dim": 32, "heads": 2}, progress=False)
-    r0 = train_mapping(world, cfg, dataset, tmp_path / "a", **kw)
-    r1 = train_mapping(world, cfg, dataset, tmp_path / "b", probe_particles=True, **kw)
+    kw = dict(steps=4, batch_size=8, ckpt_every=4, dim=32, heads=2, progress=False)
+    r0 = train_mapping(world, cfg, dataset, tmp_path / "a", MappingTrainConfig(**kw))
+    r1 = train_mapping(world, cfg, dataset, tmp_path / "b",
+                       MappingTrainConfig(probe_particles=True, **kw))
     assert "val_particle_loss" not in r0.extra
     v = r1.extra["val_particle_loss"]
     assert np.isfinite(v) and v > 0
@@ -177,7 +179,8 @@ def test_particle_probe_reports_without_changing_the_mapping(dataset, tmp_path):
     for k, t in net0.state_dict().items():  # the probe draws from its own RNG stream
         torch.testing.assert_close(net1.state_dict()[k], t)
     with pytest.raises(ValueError, match="validation split"):
-        train_mapping(world, cfg, dataset, tmp_path / "c", probe_particles=True, val_split=None, **kw)
+        train_mapping(world, cfg, dataset, tmp_path / "c",
+                      MappingTrainConfig(probe_particles=True, val_split=None, **kw))
     probe = load_particle_mapping(tmp_path / "b")
     assert probe.cfg.n_tokens == 16 and probe.cfg.context_dim == 6
     with pytest.raises(PolicyError, match="--probe-particles"):
@@ -190,25 +193,26 @@ def test_state_aware_mapping_reads_particle_states_at_t(dataset, tmp_path):
     keeps reading them after loading."""
     world, cfg = micro_world()
     pairs = latent_action_pairs(world, dataset, "val", progress=False, latents="both", state=True)
-    assert pairs["state"].shape == (len(pairs["z"]), 17, 3)
+    assert pairs.state.shape == (len(pairs.z), 17, 3)
     from lpwm.data.dataset import EpisodeDataset
 
     item = EpisodeDataset(dataset, "val")[0]
     st = encode_states(world, images_of(item["frames"][None], "cpu"))
     want = particle_state(st["z_pos"][:, :3], st["z_transp"][:, :3])[0]  # transitions 0->1..2->3
-    torch.testing.assert_close(pairs["state"][:3], want)
+    torch.testing.assert_close(pairs.state[:3], want)
     torch.testing.assert_close(want[2, :16, :2], st["z_pos"][0, 2])
-    assert not pairs["state"][:, 16].any()  # the background token
+    assert not pairs.state[:, 16].any()  # the background token
 
     net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2, state_dim=3)).eval()
-    z, s = pairs["z"][:4, None], pairs["state"][:4, None]
+    z, s = pairs.z[:4, None], pairs.state[:4, None]
     with pytest.raises(ValueError, match="state_dim=3"):
         net(z)
     with pytest.raises(ValueError, match="state_dim=0"):
         MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2))(z, s)
 
-    kw = dict(steps=4, batch_size=8, ckpt_every=4, mapping={"dim": 32, "heads": 2}, progress=False)
-    r = train_mapping(world, cfg, dataset, tmp_path / "s", with_state=True, probe_particles=True, **kw)
+    kw = dict(steps=4, batch_size=8, ckpt_every=4, dim=32, heads=2, progress=False)
+    r = train_mapping(world, cfg, dataset, tmp_path / "s",
+                      MappingTrainConfig(with_state=True, probe_particles=True, **kw))
     assert np.isfinite(r.val_loss) and np.isfinite(r.extra["val_policy_loss"])
     _, loaded, meta = load_lpwm_policy(tmp_path / "s")
     assert loaded.cfg.state_dim == 3 and meta["data"]["with_state"]
@@ -279,7 +283,7 @@ def test_latent_action_pair_count(dataset):
     # real (windows start before the last real frame)
     def count(L, real, W=4):
         return sum(sum(1 for j in range(W - 1) if o + j + 1 < real) for o in range(0, L - W + 1) if o < real - 1)
-    assert len(pairs["z"]) == count(10, 10) + count(10, 6) + count(8, 8)
+    assert len(pairs.z) == count(10, 10) + count(10, 6) + count(8, 8)
 
 
 # ----------------------------------------------------------------------------- store
@@ -357,13 +361,13 @@ def test_controller_loop_runs_in_the_pusher(tmp_path):
 
 def test_gcbc_trains_and_acts(dataset, tmp_path):
     out = tmp_path / "gcbc"
-    r = train_gcbc(dataset, out, steps=4, batch_size=8, ckpt_every=2, progress=False)
+    r = train_gcbc(dataset, out, GCBCTrainConfig(steps=4, batch_size=8, ckpt_every=2, progress=False))
     assert r.steps == 4 and r.val_loss is not None
     pol = GCBCPolicy.load(out)
     assert (pol.image_size, pol.n_views) == (SIZE, 1)
     pol.reset(np.zeros((1, SIZE, SIZE, 3), np.uint8))
     assert pol.act(np.zeros((1, SIZE, SIZE, 3), np.uint8)).shape == (2,)
-    train_gcbc(dataset, out, steps=1, goal="future", progress=False, overwrite=True)
+    train_gcbc(dataset, out, GCBCTrainConfig(steps=1, goal="future", progress=False, overwrite=True))
 
 
 @needs_sim

@@ -128,11 +128,11 @@ def test_latent_policy_probe_script_matches_the_training_pairs(dataset):
     d = 9 + 2 * world.cfg.particles.feat_dim
     assert len(got["z"]) == 8 and got["x"].shape == (8, 16, d)  # the val episode: 9 real frames
     for k_got, k_pairs in (("z", "z"), ("z_policy", "z_policy"), ("state", "state"), ("actions", "actions")):
-        torch.testing.assert_close(got[k_got][:3], pairs[k_pairs][:3])  # window 0..3 (T = 3)
+        torch.testing.assert_close(got[k_got][:3], getattr(pairs, k_pairs)[:3])  # window 0..3 (T = 3)
     # transition 5 -> 6: the pairs' window starting at frame 3 holds it at its third transition
     # (inverse: frames 3..6) and its prior at frame 5 sees frames 3..5 (T frames)
-    torch.testing.assert_close(got["z"][5], pairs["z"][3 * 3 + 2])
-    torch.testing.assert_close(got["z_policy"][5], pairs["z_policy"][3 * 3 + 2])
+    torch.testing.assert_close(got["z"][5], pairs.z[3 * 3 + 2])
+    torch.testing.assert_close(got["z_policy"][5], pairs.z_policy[3 * 3 + 2])
     net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2, state_dim=3)).eval()
     with torch.no_grad():
         want = (net(got["z"][:, None], got["state"][:, None])[:, 0] - got["actions"]).abs().sum(-1).mean()

@@ -11,6 +11,7 @@ import torch
 from lpwm.config import ConfigError
 from lpwm.nn.goal_attention import GoalAttention, GoalAttentionStack
 from lpwm.policy.controller import ControllerConfig, LPWMController
+from lpwm.policy.config import GroundingConfig, MappingTrainConfig
 from lpwm.policy.grounding import PriorHead, PriorObjective, batch_of, ground_latent_policy
 from lpwm.policy.mapping import load_lpwm_policy, train_mapping
 from lpwm.policy.pairs import STATE_KEYS, encode_states, latent_action_pairs
@@ -90,34 +91,36 @@ def test_grounding_pairs_see_the_world_models_own_head(dataset):
     _randomise(world.context.prior_goal_attn)
     pairs = latent_action_pairs(world, dataset, "train", progress=False, latents="both",
                                 prior_inputs=True, state=True)
-    assert pairs["goal_proj"].shape == (3, 17, world.cfg.world.dim)  # 3 episodes
-    assert pairs["episode"].shape == (len(pairs["z"]),) and set(pairs["episode"].tolist()) == {0, 1, 2}
+    assert pairs.goal_proj.shape == (3, 17, world.cfg.world.dim)  # 3 episodes
+    assert pairs.episode.shape == (len(pairs.z),) and set(pairs.episode.tolist()) == {0, 1, 2}
     ctx = world.context
     head = PriorHead(ctx.prior_head, ctx.prior_goal_attn)
-    b = batch_of(pairs, torch.arange(len(pairs["z"])), "cpu")
-    mu, _ = PriorObjective(head, None, 0.1).proposals(b["h"], b["goal"], b["state"])
-    torch.testing.assert_close(mu, pairs["z_policy"])
+    b = batch_of(pairs, torch.arange(len(pairs.z)), "cpu")
+    mu, _ = PriorObjective(head, None, 0.1).proposals(b.h, b.goal, b.state)
+    torch.testing.assert_close(mu, pairs.z_policy)
     # the particle state is read: without it the means differ
-    assert not torch.allclose(PriorObjective(head, None, 0.1).proposals(b["h"], b["goal"])[0], mu)
+    assert not torch.allclose(PriorObjective(head, None, 0.1).proposals(b.h, b.goal)[0], mu)
     # with no goal path the pairs' goals are not used, as before
     plain, _ = micro_world()
     p2 = latent_action_pairs(plain, dataset, "train", progress=False, latents="both", prior_inputs=True)
-    torch.testing.assert_close(PriorHead(plain.context.prior_head)(p2["h"]).chunk(2, -1)[0], p2["z_policy"])
+    torch.testing.assert_close(PriorHead(plain.context.prior_head)(p2.h).chunk(2, -1)[0], p2.z_policy)
 
 
 def _state_policy(dataset, folder, steps: int):
     """A state-aware policy folder on the untrained goal-conditioned micro world: (world, folder)."""
     world, cfg = micro_world()
-    train_mapping(world, cfg, dataset, folder, steps=steps, batch_size=8, ckpt_every=steps,
-                  with_state=True, mapping={"dim": 32, "heads": 2}, progress=False)
+    train_mapping(world, cfg, dataset, folder, MappingTrainConfig(
+        steps=steps, batch_size=8, ckpt_every=steps, with_state=True, dim=32, heads=2,
+        progress=False))
     return world, folder
 
 
 def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path):
     world, pol = _state_policy(dataset, tmp_path / "pol", 4)
     out = tmp_path / "g"
-    r = ground_latent_policy(pol, dataset, out, steps=40, batch_size=16, lr=3e-3, ckpt_every=20,
-                             window_stride=1, progress=False, goal_attention=2)
+    r = ground_latent_policy(pol, dataset, out, GroundingConfig(
+        steps=40, batch_size=16, lr=3e-3, ckpt_every=20, window_stride=1, progress=False,
+        goal_attention=2))
     assert r.extra["val_means"] != r.extra["before_means"]
     w2, m2, meta = load_lpwm_policy(out)
     assert meta["grounding"]["goal_attention"] == 2
@@ -130,8 +133,8 @@ def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path
     assert any(not torch.equal(new[k], torch.zeros_like(new[k])) for k in added
                if k.endswith("cross_out.weight"))  # the goal branch was trained off zero
     # grounding the grounded folder again keeps its module
-    ground_latent_policy(out, dataset, tmp_path / "g2", steps=2, batch_size=4, ckpt_every=2,
-                         window_stride=1, progress=False)
+    ground_latent_policy(out, dataset, tmp_path / "g2", GroundingConfig(
+        steps=2, batch_size=4, ckpt_every=2, window_stride=1, progress=False))
     w3, _, _ = load_lpwm_policy(tmp_path / "g2")
     assert w3.context.prior_goal_attn is not None
     ctrl = LPWMController(w2, m2, ControllerConfig(history=2, sample=False, latent="policy"))
@@ -141,9 +144,11 @@ def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path
     assert a.shape == (2,) and np.isfinite(a).all()
     plain, plain_cfg = micro_world(goal=False)
     p2 = tmp_path / "pol-nogoal"
-    train_mapping(plain, plain_cfg, dataset, p2, steps=1, batch_size=4, ckpt_every=1, progress=False)
+    train_mapping(plain, plain_cfg, dataset, p2,
+                  MappingTrainConfig(steps=1, batch_size=4, ckpt_every=1, progress=False))
     with pytest.raises(ValueError, match="goal-conditioned"):
-        ground_latent_policy(p2, dataset, tmp_path / "g3", steps=1, progress=False, goal_attention=2)
+        ground_latent_policy(p2, dataset, tmp_path / "g3",
+                             GroundingConfig(steps=1, progress=False, goal_attention=2))
 
 
 def test_a_world_model_trains_with_the_switch_on():

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from lpwm.cli import main as lpwm_main
-from lpwm.policy.grounding import PriorObjective, gaussian_kl, ground_latent_policy
+from lpwm.policy.config import GroundingConfig, MappingTrainConfig
+from lpwm.policy.grounding import PriorObjective, batch_of, gaussian_kl, ground_latent_policy
 from lpwm.policy.mapping import load_lpwm_policy, train_mapping
 from lpwm.policy.pairs import (STATE_KEYS, encode_states, goal_images_of, images_of,
                                latent_action_pairs)
@@ -28,8 +29,8 @@ def dataset(tmp_path_factory):
 def policy(dataset, tmp_path_factory):
     world, cfg = micro_world()
     out = tmp_path_factory.mktemp("grounding") / "pol"
-    train_mapping(world, cfg, dataset, out, steps=4, batch_size=8, ckpt_every=4, with_state=True,
-                  mapping={"dim": 32, "heads": 2}, progress=False)
+    train_mapping(world, cfg, dataset, out, MappingTrainConfig(
+        steps=4, batch_size=8, ckpt_every=4, with_state=True, dim=32, heads=2, progress=False))
     return out
 
 
@@ -53,16 +54,16 @@ def test_prior_input_pairs_match_a_direct_pass(dataset):
     inverse head's log-variance of t -> t+1 (checked on the first window of the val episode)."""
     world, _ = micro_world()
     pairs = latent_action_pairs(world, dataset, "val", progress=False, latents="both", prior_inputs=True)
-    assert pairs["h"].shape == (len(pairs["z"]), 17, world.cfg.world.dim)
-    torch.testing.assert_close(world.context.prior_head(pairs["h"]).chunk(2, -1)[0], pairs["z_policy"])
+    assert pairs.h.shape == (len(pairs.z), 17, world.cfg.world.dim)
+    torch.testing.assert_close(world.context.prior_head(pairs.h).chunk(2, -1)[0], pairs.z_policy)
     from lpwm.data.dataset import EpisodeDataset
 
     item = EpisodeDataset(dataset, "val")[0]
     st = encode_states(world, images_of(item["frames"][None, :4], "cpu"))  # the first T+1 frames
     gp = world.goal_projection(goal_images_of(item["goal"][None], "cpu"))
     c = world.context(*(st[k] for k in STATE_KEYS), goal_proj=gp)
-    torch.testing.assert_close(pairs["z_logvar"][:3], c.post_logvar[0, 1:])
-    torch.testing.assert_close(pairs["z"][:3], c.post_mu[0, 1:])
+    torch.testing.assert_close(pairs.z_logvar[:3], c.post_logvar[0, 1:])
+    torch.testing.assert_close(pairs.z[:3], c.post_mu[0, 1:])
     with pytest.raises(ValueError, match="prior_inputs"):
         latent_action_pairs(world, dataset, "val", progress=False, latents="policy", prior_inputs=True)
 
@@ -79,14 +80,15 @@ def test_gaussian_kl_matches_torch_distributions():
 def test_grounding_changes_the_prior_head_only_and_lowers_its_loss(dataset, policy, tmp_path):
     world, mapping, _ = load_lpwm_policy(policy)
     pairs = latent_action_pairs(world, dataset, "train", progress=False, state=True, prior_inputs=True)
-    before = PriorObjective(world.context.prior_head, mapping, 0.1)(pairs, sample=False)[0].item()
+    every = batch_of(pairs, torch.arange(len(pairs)), "cpu")
+    before = PriorObjective(world.context.prior_head, mapping, 0.1)(every, sample=False)[0].item()
     out = tmp_path / "g"
-    r = ground_latent_policy(policy, dataset, out, steps=30, batch_size=16, lr=1e-2, ckpt_every=15,
-                             window_stride=1, progress=False)
+    r = ground_latent_policy(policy, dataset, out, GroundingConfig(
+        steps=30, batch_size=16, lr=1e-2, ckpt_every=15, window_stride=1, progress=False))
     assert {"before_means", "val_means", "val_samples", "val_kl"} <= set(r.extra)
     w2, m2, meta = load_lpwm_policy(out)
     assert meta["grounding"]["steps"] == 30 and meta["grounding"]["kl_weight"] == 0.1
-    after = PriorObjective(w2.context.prior_head, m2, 0.1)(pairs, sample=False)[0].item()
+    after = PriorObjective(w2.context.prior_head, m2, 0.1)(every, sample=False)[0].item()
     assert after < before
     old, new = world.state_dict(), w2.state_dict()
     changed = {k for k in old if not torch.equal(old[k], new[k])}
@@ -96,7 +98,7 @@ def test_grounding_changes_the_prior_head_only_and_lowers_its_loss(dataset, poli
     for k, v in w_old["mapping"].items():
         torch.testing.assert_close(w_new["mapping"][k], v)
     with pytest.raises(ValueError, match="input policy"):
-        ground_latent_policy(policy, dataset, policy, steps=1, progress=False)
+        ground_latent_policy(policy, dataset, policy, GroundingConfig(steps=1, progress=False))
 
 
 def test_cli_ground(dataset, policy, tmp_path, capsys):

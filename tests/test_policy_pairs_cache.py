@@ -31,17 +31,17 @@ def test_cache_returns_the_pairs_and_reads_them_back_for_the_same_key_only(datas
     cache = tmp_path / "cache"
     logs = []
     got = pc.cached_pairs(cache, world, dataset, "train", 2, log=logs.append, progress=False, state=True)
-    assert set(got) == set(want) == {"z", "actions", "state"}
-    for k in want:
-        torch.testing.assert_close(got[k], want[k])
+    assert set(got.tensors()) == set(want.tensors()) == {"z", "actions", "state"}
+    for k in want.tensors():
+        torch.testing.assert_close(getattr(got, k), getattr(want, k))
     files = sorted(cache.glob("pairs-*.safetensors"))
     assert len(files) == 1 and "cached in" in logs[-1]
 
     monkeypatch.setattr(pc, "latent_action_pairs", _fail)
     again = pc.cached_pairs(cache, world, dataset, "train", 2, log=logs.append, progress=False, state=True)
     assert "read from the cache" in logs[-1]
-    for k in want:
-        torch.testing.assert_close(again[k], want[k])
+    for k in want.tensors():
+        torch.testing.assert_close(getattr(again, k), getattr(want, k))
 
     # another stride, other weights, another split: other keys, so computed (here: refused)
     for kwargs, w in (({"window_stride": 1}, world), ({}, None), ({"split": "val"}, world)):
@@ -73,7 +73,7 @@ def test_a_file_with_another_stored_key_is_recomputed(dataset, tmp_path):
     logs = []
     got = pc.cached_pairs(cache, world, dataset, "val", 1, log=logs.append, progress=False)
     assert "made for another key" in logs[0]
-    torch.testing.assert_close(got["z"], latent_action_pairs(world, dataset, "val", 1, progress=False)["z"])
+    torch.testing.assert_close(got.z, latent_action_pairs(world, dataset, "val", 1, progress=False).z)
 
 
 def test_changed_data_index_changes_the_key(dataset, tmp_path):

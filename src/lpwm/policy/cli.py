@@ -16,6 +16,9 @@ import json
 import sys
 from pathlib import Path
 
+from lpwm.policy.config import (GCBCTrainConfig, GroundingConfig, MappingTrainConfig,
+                                PairsTrainConfig, PolicyTrainConfig)
+
 EXAMPLES = """examples:
   lpwm policy train runs/pusher --data data/pusher --out policies/pusher --steps 2000
   lpwm policy train-gcbc --data data/pusher --out policies/gcbc --steps 5000
@@ -30,24 +33,42 @@ EXAMPLES = """examples:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:1")
     p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (torch.set_num_threads)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
 
 
-def _training(p: argparse.ArgumentParser, steps: int, batch: int) -> None:
+def _training(p: argparse.ArgumentParser, d: PolicyTrainConfig) -> None:
+    """The options of every trainer, with the defaults of its config `d` (the option's dest is
+    the config field's name: `train_config` reads them back)."""
     p.add_argument("--data", type=Path, required=True, metavar="DIR", help="dataset folder (video, actions, goals)")
     p.add_argument("--out", type=Path, required=True, metavar="POLICY", help="policy folder to write")
-    p.add_argument("--steps", type=int, default=steps)
-    p.add_argument("--batch-size", type=int, default=batch)
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--weight-decay", type=float, default=0.0)
-    p.add_argument("--loss", choices=("l1", "mse"), default="l1")
-    p.add_argument("--split", default="train")
-    p.add_argument("--val-split", default="val", help="validation split ('' for none)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ckpt-every", type=int, default=500, metavar="N",
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--loss", choices=("l1", "mse"), default=d.loss)
+    p.add_argument("--split", default=d.split)
+    p.add_argument("--val-split", type=lambda s: s or None, default=d.val_split,
+                   help="validation split ('' for none)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--ckpt-every", type=int, default=d.ckpt_every, metavar="N",
                    help="validate and update the policy folder every N steps")
     p.add_argument("--overwrite", action="store_true", help="replace an existing policy in --out")
+    if isinstance(d, PairsTrainConfig):
+        p.add_argument("--window-stride", type=int, default=d.window_stride, metavar="S",
+                       help="use every S-th window offset when computing the latent-action pairs")
+        p.add_argument("--pairs-cache", metavar="DIR",
+                       help="folder caching the latent-action pairs per world model, data and "
+                            "settings: later runs (policy train and ground) read them instead of "
+                            "encoding the data again")
     _common(p)
+
+
+def train_config(cls: type, args: argparse.Namespace):
+    """The training config `cls` (a `PolicyTrainConfig`) of parsed options: each field from the
+    option of the same name; fields without an option (GCBC's network widths) keep their
+    defaults."""
+    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
+                  if hasattr(args, f.name)})
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -64,18 +85,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="an `lpwm train` run folder or checkpoint folder (a goal-conditioned LPWM)")
     t.add_argument("--which", default="last", choices=("last", "best_elbo", "best_lpips"),
                    help="checkpoint slot of a run folder")
-    _training(t, steps=2000, batch=256)
-    t.add_argument("--dim", type=int, default=128, help="mapping transformer width D")
-    t.add_argument("--layers", type=int, default=2)
-    t.add_argument("--heads", type=int, default=4)
-    t.add_argument("--dropout", type=float, default=0.0)
-    t.add_argument("--no-token-embed", action="store_true",
+    m = MappingTrainConfig()
+    _training(t, m)
+    t.add_argument("--dim", type=int, default=m.dim, help="mapping transformer width D")
+    t.add_argument("--layers", type=int, default=m.layers)
+    t.add_argument("--heads", type=int, default=m.heads)
+    t.add_argument("--dropout", type=float, default=m.dropout)
+    t.add_argument("--no-token-embed", dest="token_embed", action="store_false",
                    help="no learned per-particle-index embedding (plain attention pooling)")
-    t.add_argument("--window-stride", type=int, default=1, metavar="S",
-                   help="use every S-th window offset when computing latent actions")
-    t.add_argument("--pairs-cache", metavar="DIR",
-                   help="folder caching the latent actions per world model, data and settings: "
-                        "later runs read them instead of encoding the data again")
     t.add_argument("--probe-particles", action="store_true",
                    help="also train the same network on the encoder's particle changes and report "
                         "its val loss (val_particle_loss): what the particles show of the action")
@@ -85,11 +102,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.set_defaults(func=run_train)
 
     g = sub.add_parser("train-gcbc", help="train the goal-conditioned behaviour-cloning baseline")
-    _training(g, steps=5000, batch=64)
-    g.add_argument("--goal", choices=("episode", "future"), default="episode",
+    gc = GCBCTrainConfig()
+    _training(g, gc)
+    g.add_argument("--goal", choices=("episode", "future"), default=gc.goal,
                    help="goal image: the episode's stored goal, or a later frame (hindsight)")
     g.add_argument("--max-goal-dist", type=int, metavar="N", help="with --goal future: at most N frames ahead")
-    g.add_argument("--no-augment", action="store_true", help="no random-shift augmentation")
+    g.add_argument("--no-augment", dest="augment", action="store_false",
+                   help="no random-shift augmentation")
     g.set_defaults(func=run_train_gcbc)
 
     e = sub.add_parser("eval", help="closed-loop success rates in an environment",
@@ -152,18 +171,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    "through the policy's frozen mapping network (plus the context "
                                    "KL); writes a new policy folder (lpwm.policy.grounding).")
     r.add_argument("policy", type=Path, metavar="POLICY", help="an lpwm policy folder (`lpwm policy train`)")
-    _training(r, steps=2000, batch=128)
-    r.set_defaults(lr=3e-3)
-    r.add_argument("--kl-weight", type=float, default=0.1,
+    gr = GroundingConfig()
+    _training(r, gr)
+    r.add_argument("--kl-weight", type=float, default=gr.kl_weight,
                    help="weight of the context KL to the inverse head's posterior")
     r.add_argument("--sample", action="store_true",
                    help="decode reparameterised samples of the latent policy (default: its means, "
                         "for `policy eval --mean`)")
-    r.add_argument("--window-stride", type=int, default=4, metavar="S",
-                   help="use every S-th window offset when computing the training pairs")
-    r.add_argument("--pairs-cache", metavar="DIR",
-                   help="folder caching the pairs (as in `policy train --pairs-cache`)")
-    r.add_argument("--goal-attention", type=int, nargs="?", const=1, default=0, metavar="N",
+    r.add_argument("--goal-attention", type=int, nargs="?", const=1, default=gr.goal_attention,
+                   metavar="N",
                    help="not in the reference: put N (default 1) GoalAttention blocks (the goal's "
                         "particle tokens as attention keys) in front of the head and train them "
                         "too (lpwm.nn.goal_attention)")
@@ -175,11 +191,6 @@ def _setup(args) -> None:
         import torch
 
         torch.set_num_threads(args.threads)
-
-
-def _mapping_overrides(args) -> dict:
-    return {"dim": args.dim, "layers": args.layers, "heads": args.heads, "dropout": args.dropout,
-            "token_embed": not args.no_token_embed}
 
 
 def run_train(args) -> int:
@@ -199,15 +210,8 @@ def run_train(args) -> int:
     if not cfg.model.world.goal_condition:
         print("note: the world model is not goal-conditioned; the controller will then steer "
               "towards goals only by choosing among candidate plans", file=sys.stderr)
-    r = train_mapping(world, cfg, args.data, args.out, steps=args.steps, batch_size=args.batch_size,
-                      lr=args.lr, weight_decay=args.weight_decay, mapping=_mapping_overrides(args),
-                      loss=args.loss, split=args.split, val_split=args.val_split or None,
-                      window_stride=args.window_stride, seed=args.seed, device=args.device,
-                      ckpt_every=args.ckpt_every, progress=not args.no_progress,
-                      overwrite=args.overwrite,
-                      world_source={"checkpoint": str(Path(path).resolve())},
-                      probe_particles=args.probe_particles, with_state=args.with_state,
-                      pairs_cache=args.pairs_cache)
+    r = train_mapping(world, cfg, args.data, args.out, train_config(MappingTrainConfig, args),
+                      world_source={"checkpoint": str(Path(path).resolve())})
     val = f", val {r.val_loss:.4f}" if r.val_loss is not None else ""
     if "val_policy_loss" in r.extra:
         val += (f" (best constant action {r.extra['val_const_loss']:.4f}; on the latent policy's "
@@ -226,13 +230,7 @@ def run_ground(args) -> int:
         raise ValueError(f"--data {args.data}: no such folder")
     if args.loss != "l1":
         raise ValueError("--loss: grounding uses the policy's own mapping loss; leave it at l1")
-    r = ground_latent_policy(args.policy, args.data, args.out, steps=args.steps,
-                             batch_size=args.batch_size, lr=args.lr, kl_weight=args.kl_weight,
-                             sample=args.sample, weight_decay=args.weight_decay, split=args.split,
-                             val_split=args.val_split or None, window_stride=args.window_stride,
-                             seed=args.seed, device=args.device, ckpt_every=args.ckpt_every,
-                             progress=not args.no_progress, overwrite=args.overwrite,
-                             pairs_cache=args.pairs_cache, goal_attention=args.goal_attention)
+    r = ground_latent_policy(args.policy, args.data, args.out, train_config(GroundingConfig, args))
     x = r.extra
     if "val_means" in x:
         print(f"latent policy, val action error through the mapping: means {x['before_means']:.4f} -> "
@@ -248,11 +246,7 @@ def run_train_gcbc(args) -> int:
     _setup(args)
     if not args.data.is_dir():
         raise ValueError(f"--data {args.data}: no such folder")
-    r = train_gcbc(args.data, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                   weight_decay=args.weight_decay, loss=args.loss, goal=args.goal,
-                   max_goal_dist=args.max_goal_dist, augment=not args.no_augment, split=args.split,
-                   val_split=args.val_split or None, seed=args.seed, device=args.device,
-                   ckpt_every=args.ckpt_every, progress=not args.no_progress, overwrite=args.overwrite)
+    r = train_gcbc(args.data, args.out, train_config(GCBCTrainConfig, args))
     val = f", val {r.val_loss:.4f}" if r.val_loss is not None else ""
     print(f"gcbc: {r.steps} steps, train {args.loss} {r.train_loss:.4f}{val}; policy in {args.out}")
     return 0
@@ -329,7 +323,7 @@ def run_eval(args) -> int:
         env_kwargs = baseline_env_kwargs(env_kwargs, desc)
     report = evaluate(policy, args.env, args.episodes, seeds=args.seeds, tasks=args.tasks,
                       max_steps=args.max_steps, env_kwargs=env_kwargs,
-                      progress=not args.no_progress, describe=desc)
+                      progress=args.progress, describe=desc)
     safe_env = args.env.replace("/", "_")
     out = args.out
     if out is None:
@@ -363,7 +357,7 @@ def run_diagnose(args) -> int:
     result = diagnose(world, mapping, args.data, args.split, particle_mapping=probe, gcbc=gcbc,
                       horizon=args.horizon, history=args.history, samples=args.samples,
                       every=args.every, episodes=args.episodes, loss=meta["optim"]["loss"],
-                      seed=args.seed, device=device, progress=not args.no_progress)
+                      seed=args.seed, device=device, progress=args.progress)
     out = args.out or args.policy / f"diagnose-{args.split}.json"
     write_report({"policy": str(args.policy.resolve()), "data": str(args.data.resolve()),
                   **result.to_dict()}, out)

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lpwm.nn.cnn import ConvBlock
+from lpwm.policy.config import GCBCTrainConfig
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step
 from lpwm.policy.pairs import goal_images_of
 from lpwm.policy.store import check_new_folder, load_policy, save_policy
@@ -87,80 +88,78 @@ def _pairs(batch):
     return obs, goal, batch.actions[:, 0].float(), batch.valid[:, 1]
 
 
-def train_gcbc(data_dir, out, *, steps: int = 5000, batch_size: int = 64, lr: float = 3e-4,
-               weight_decay: float = 0.0, loss: str = "l1", goal: str = "episode",
-               max_goal_dist: Optional[int] = None, augment: bool = True,
-               channels: tuple[int, ...] = (32, 64, 128, 128), hidden: int = 256,
-               split: str = "train", val_split: Optional[str] = "val", seed: int = 0,
-               device="auto", ckpt_every: int = 500, progress: bool = True,
-               overwrite: bool = False) -> FitResult:
-    """Train GCBC on `data_dir` and write the policy folder `out` (see the module docstring)."""
+def train_gcbc(data_dir, out, config: Optional[GCBCTrainConfig] = None) -> FitResult:
+    """Train GCBC on `data_dir` as `config` says (default `GCBCTrainConfig()`) and write the
+    policy folder `out` (see the module docstring)."""
     from lpwm.data.dataset import WindowDataset, collate
 
-    out = check_new_folder(out, overwrite)
-    dev = resolve_device(device)
-    torch.manual_seed(seed)
-    kw = dict(window=2, short="skip", goal=goal, max_goal_dist=max_goal_dist)
-    train = WindowDataset(data_dir, split, **kw)
+    c = config or GCBCTrainConfig()
+    out = check_new_folder(out, c.overwrite)
+    dev = resolve_device(c.device)
+    torch.manual_seed(c.seed)
+    kw = dict(window=2, short="skip", goal=c.goal, max_goal_dist=c.max_goal_dist)
+    train = WindowDataset(data_dir, c.split, **kw)
     first = collate(train.__getitems__([0]))
     if first.actions is None:
-        raise ValueError(f"{data_dir}: split {split!r} has no actions")
+        raise ValueError(f"{data_dir}: split {c.split!r} has no actions")
     if first.goal is None:
-        raise ValueError(f"{data_dir}: split {split!r} has no goal images; use goal='future'")
+        raise ValueError(f"{data_dir}: split {c.split!r} has no goal images; use goal='future'")
     val = None
-    if val_split:
+    if c.val_split:
         try:
-            val = WindowDataset(data_dir, val_split, **kw)
+            val = WindowDataset(data_dir, c.val_split, **kw)
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
     _, _, V, H, W, _ = first.frames.shape
     if H != W:
         raise ValueError(f"{data_dir}: GCBC expects square images, got {H}x{W}")
     cfg = GCBCConfig(image_size=int(H), n_views=int(V), action_dim=int(first.actions.shape[-1]),
-                     channels=tuple(channels), hidden=hidden)
+                     channels=tuple(c.channels), hidden=c.hidden)
     net = GCBCNet(cfg).to(dev)
-    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
-    gen = torch.Generator().manual_seed(seed)
-    pad = H // 16 if augment else 0
+    opt = torch.optim.AdamW(net.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+    gen = torch.Generator().manual_seed(c.seed)
+    pad = H // 16 if c.augment else 0
 
     def step_fn(step: int) -> float:
         net.train()
-        idx = torch.randint(0, len(train), (batch_size,), generator=gen).tolist()
+        idx = torch.randint(0, len(train), (c.batch_size,), generator=gen).tolist()
         obs, g, a, m = _pairs(collate(train.__getitems__(idx)))
         x = random_shift(torch.cat([obs, g], 1).flatten(1, 2), pad, gen).view(len(idx), 2 * V, 3, H, W)
         obs, g = x[:, :V].to(dev), x[:, V:].to(dev)
-        return optimizer_step(opt, action_loss(net(obs, g), a.to(dev), m.to(dev), kind=loss))
+        return optimizer_step(opt, action_loss(net(obs, g), a.to(dev), m.to(dev), kind=c.loss))
 
     @torch.no_grad()
     def val_fn() -> Optional[float]:
         if val is None:
             return None
         net.eval()
-        vgen = torch.Generator().manual_seed(seed + 1)  # the same validation windows every time
+        vgen = torch.Generator().manual_seed(c.seed + 1)  # the same validation windows every time
         idx = torch.randint(0, len(val), (min(2048, len(val)),), generator=vgen).tolist()
         num = den = 0.0
         for s in range(0, len(idx), 256):
             obs, g, a, m = _pairs(collate(val.__getitems__(idx[s:s + 256])))
             n = float(m.sum())
             if n:
-                num += action_loss(net(obs.to(dev), g.to(dev)), a.to(dev), m.to(dev), kind=loss).item() * n
+                err = action_loss(net(obs.to(dev), g.to(dev)), a.to(dev), m.to(dev), kind=c.loss)
+                num += err.item() * n
                 den += n
         return num / den if den else None
 
     meta = {
         "gcbc": cfg.to_dict(), "action_dim": cfg.action_dim, "image_size": cfg.image_size,
         "n_views": cfg.n_views,
-        "data": {"path": str(Path(data_dir).resolve()), "split": split, "val_split": val_split,
-                 "windows": len(train), "goal": goal, "max_goal_dist": max_goal_dist},
-        "optim": {"steps": steps, "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
-                  "loss": loss, "augment": augment, "seed": seed},
+        "data": {"path": str(Path(data_dir).resolve()), "split": c.split, "val_split": c.val_split,
+                 "windows": len(train), "goal": c.goal, "max_goal_dist": c.max_goal_dist},
+        "optim": {"steps": c.steps, "batch_size": c.batch_size, "lr": c.lr,
+                  "weight_decay": c.weight_decay, "loss": c.loss, "augment": c.augment,
+                  "seed": c.seed},
     }
 
     def save_fn(step: int, record: dict) -> None:
         save_policy(out, "gcbc", {"gcbc": net.state_dict()}, dict(meta, train=record))
 
-    return fit(step_fn, steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=ckpt_every,
-               progress=progress, desc="gcbc")
+    return fit(step_fn, c.steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=c.ckpt_every,
+               progress=c.progress, desc="gcbc")
 
 
 class GCBCPolicy:

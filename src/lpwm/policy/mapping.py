@@ -18,7 +18,7 @@ V*(M+1) latent actions of a timestep are one token set (views major), plus [ACT]
 learns from come from `lpwm.policy.pairs.latent_action_pairs`.
 
     world, cfg = load_model("runs/pusher")                       # frozen goal-conditioned LPWM
-    result = train_mapping(world, cfg, "data/pusher", "policies/pusher", steps=2000)
+    result = train_mapping(world, cfg, "data/pusher", "policies/pusher", MappingTrainConfig(steps=2000))
 """
 from __future__ import annotations
 
@@ -32,8 +32,9 @@ from torch import nn
 
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.transformer import Attention, Mlp
+from lpwm.policy.config import MappingTrainConfig
 from lpwm.policy.loop import FitResult, action_loss, fit, optimizer_step
-from lpwm.policy.pairs import STATE_DIM
+from lpwm.policy.pairs import STATE_DIM, LatentActionPairs
 from lpwm.policy.pairs_cache import cached_pairs
 from lpwm.policy.store import PolicyError, check_new_folder, load_policy, save_policy
 from lpwm.utils import resolve_device
@@ -141,21 +142,17 @@ class MappingNetwork(nn.Module):
 # ------------------------------------------------------------------------------ training
 
 
-def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_size: int = 256,
-                  lr: float = 3e-4, weight_decay: float = 0.0, mapping: Optional[dict] = None,
-                  loss: str = "l1", split: str = "train", val_split: Optional[str] = "val",
-                  window_stride: int = 1, seed: int = 0, device="auto", ckpt_every: int = 500,
-                  progress: bool = True, overwrite: bool = False,
-                  world_source: Optional[dict] = None, probe_particles: bool = False,
-                  with_state: bool = False, pairs_cache: Optional[str] = None) -> FitResult:
+def train_mapping(world, world_cfg, data_dir, out, config: Optional[MappingTrainConfig] = None, *,
+                  world_source: Optional[dict] = None) -> FitResult:
     """Train the mapping network on `data_dir` with the frozen LPWM `world` (config
     `world_cfg`, an LpwmConfig) and write the policy folder `out` (mapping + world weights).
 
-    mapping: MappingConfig fields to override (dim, layers, heads, dropout, token_embed).
-    The latent actions of the data are computed once (`latent_action_pairs`; read from or
-    written to the folder `pairs_cache` when given, `lpwm.policy.pairs_cache`), then `steps`
-    Adam steps on random batches of pairs; every `ckpt_every` steps the validation L1 (on
-    `val_split`, when the data has it) is measured and the policy folder is updated.
+    config (default `MappingTrainConfig()`): the network's shape, the optimisation and the
+    data. The latent actions of the data are computed once (`latent_action_pairs`; read from
+    or written to the folder `config.pairs_cache` when given, `lpwm.policy.pairs_cache`), then
+    `steps` Adam steps on random batches of pairs; every `ckpt_every` steps the validation
+    loss (on `val_split`, when the data has it) is measured and the policy folder is updated.
+    world_source: recorded in policy.json as where the world model came from.
 
     probe_particles: first train the same network, for the same steps, on the encoder's
     particle changes of the same transitions (`particle_changes`) instead of the latent actions,
@@ -166,38 +163,38 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
     (`particle_state`, MappingConfig.state_dim=3), so that it can tell where the motion its
     latent actions announce takes place. The controller gives it the imagined states.
     """
-    if probe_particles and not val_split:
+    c = config or MappingTrainConfig()
+    if c.probe_particles and not c.val_split:
         raise ValueError("probe_particles needs a validation split (val_split)")
-    out = check_new_folder(out, overwrite)
-    dev = resolve_device(device)
-    torch.manual_seed(seed)
+    out = check_new_folder(out, c.overwrite)
+    dev = resolve_device(c.device)
+    torch.manual_seed(c.seed)
     world = world.to(dev).eval()
     for p in world.parameters():
         p.requires_grad_(False)
-    train = cached_pairs(pairs_cache, world, data_dir, split, window_stride, device=dev, progress=progress,
-                         particles=probe_particles, state=with_state)
+    content = dict(particles=c.probe_particles, state=c.with_state)
+    train = cached_pairs(c.pairs_cache, world, data_dir, c.split, c.window_stride, device=dev,
+                         progress=c.progress, **content)
     val = None
-    if val_split:
+    if c.val_split:
         try:
-            val = cached_pairs(pairs_cache, world, data_dir, val_split, window_stride, device=dev,
-                               progress=progress, latents="both", particles=probe_particles,
-                               state=with_state)
+            val = cached_pairs(c.pairs_cache, world, data_dir, c.val_split, c.window_stride,
+                               device=dev, progress=c.progress, latents="both", **content)
         except (FileNotFoundError, ValueError, KeyError) as e:
             print(f"no validation ({e})")
-    if probe_particles and val is None:
-        raise ValueError(f"probe_particles needs a validation split; {val_split!r} has none")
-    n_tok, d_c = train["z"].shape[1:]
+    if c.probe_particles and val is None:
+        raise ValueError(f"probe_particles needs a validation split; {c.val_split!r} has none")
+    n_tok, d_c = train.z.shape[1:]
     cfg = MappingConfig(context_dim=int(d_c), n_tokens=int(n_tok),
-                        action_dim=int(train["actions"].shape[1]),
-                        state_dim=STATE_DIM if with_state else 0)
-    cfg = MappingConfig.from_dict({**cfg.to_dict(), **(mapping or {})})
-    a_train = train["actions"].to(dev)
+                        action_dim=int(train.actions.shape[1]),
+                        state_dim=STATE_DIM if c.with_state else 0, **c.network())
+    a_train = train.actions.to(dev)
 
     def regressor(net: MappingNetwork, x_train: torch.Tensor, s_train: Optional[torch.Tensor] = None):
         """(step_fn, loss_on) training `net` on inputs x_train [S, N, d] (and particle states
         s_train [S, N, state_dim] when the network reads them) -> a_train."""
-        opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
-        gen = torch.Generator(device="cpu").manual_seed(seed)
+        opt = torch.optim.AdamW(net.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        gen = torch.Generator(device="cpu").manual_seed(c.seed)
         x_train = x_train.to(dev)
         s_train = None if s_train is None else s_train.to(dev)
 
@@ -206,9 +203,10 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
 
         def step_fn(step: int) -> float:
             net.train()
-            idx = torch.randint(0, len(x_train), (batch_size,), generator=gen).to(dev)
+            idx = torch.randint(0, len(x_train), (c.batch_size,), generator=gen).to(dev)
             st = None if s_train is None else s_train[idx]
-            return optimizer_step(opt, action_loss(predict(x_train[idx], st), a_train[idx], kind=loss))
+            return optimizer_step(opt, action_loss(predict(x_train[idx], st), a_train[idx],
+                                                   kind=c.loss))
 
         @torch.no_grad()
         def loss_on(x_all: torch.Tensor, actions: torch.Tensor,
@@ -218,68 +216,67 @@ def train_mapping(world, world_cfg, data_dir, out, *, steps: int = 2000, batch_s
             for s in range(0, len(x_all), 4096):
                 x, a = x_all[s:s + 4096].to(dev), actions[s:s + 4096].to(dev)
                 st = None if s_all is None else s_all[s:s + 4096].to(dev)
-                total += action_loss(predict(x, st), a, kind=loss).item() * len(x)
+                total += action_loss(predict(x, st), a, kind=c.loss).item() * len(x)
             return total / len(x_all)
 
         return step_fn, loss_on
 
     extra: dict = {}
     probe_net, probe_cfg = None, None
-    if probe_particles:
-        n_part, d_part = train["particles"].shape[1:]
+    if c.probe_particles:
+        n_part, d_part = train.particles.shape[1:]
         probe_cfg = MappingConfig.from_dict({**cfg.to_dict(), "context_dim": int(d_part),
                                              "n_tokens": int(n_part), "state_dim": 0})
         # its own RNG stream: the mapping network below is the same with or without the probe
         with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
-            torch.manual_seed(seed + 1)
+            torch.manual_seed(c.seed + 1)
             probe_net = MappingNetwork(probe_cfg).to(dev)
-            probe_step, probe_loss = regressor(probe_net, train["particles"])
-            fit(probe_step, steps, save_fn=lambda step, record: None, ckpt_every=steps,
-                progress=progress, desc="particle probe")
-            extra["val_particle_loss"] = probe_loss(val["particles"], val["actions"])
-        print(f"particle probe: val {loss} {extra['val_particle_loss']:.4f}", flush=True)
+            probe_step, probe_loss = regressor(probe_net, train.particles)
+            fit(probe_step, c.steps, save_fn=lambda step, record: None, ckpt_every=c.steps,
+                progress=c.progress, desc="particle probe")
+            extra["val_particle_loss"] = probe_loss(val.particles, val.actions)
+        print(f"particle probe: val {c.loss} {extra['val_particle_loss']:.4f}", flush=True)
 
     net = MappingNetwork(cfg).to(dev)
-    step_fn, loss_on_x = regressor(net, train["z"], train.get("state"))
+    step_fn, loss_on_x = regressor(net, train.z, train.state)
 
-    def loss_on(pairs: dict) -> float:
-        return loss_on_x(pairs["z"], pairs["actions"], pairs.get("state"))
+    def loss_on(pairs: LatentActionPairs, z: torch.Tensor) -> float:
+        return loss_on_x(z, pairs.actions, pairs.state)
 
     def val_fn() -> Optional[float]:
-        return None if val is None else loss_on(val)
+        return None if val is None else loss_on(val, val.z)
 
     # reference points for the validation loss: the best constant action (the per-dimension
     # median for L1, the mean for MSE) and the mapping applied to the latent policy's means
-    const = a_train.median(0).values if loss == "l1" else a_train.mean(0)
+    const = a_train.median(0).values if c.loss == "l1" else a_train.mean(0)
     val_const = (None if val is None else
-                 action_loss(const.expand_as(val["actions"]), val["actions"].to(dev), kind=loss).item())
+                 action_loss(const.expand_as(val.actions), val.actions.to(dev), kind=c.loss).item())
 
     p = world_cfg.model.particles
     meta = {
         "mapping": cfg.to_dict(),
         "world": {"config": world_cfg.to_dict(), **(world_source or {})},
         "action_dim": cfg.action_dim, "image_size": p.image_size, "n_views": p.n_views,
-        "data": {"path": str(Path(data_dir).resolve()), "split": split, "val_split": val_split,
-                 "pairs": len(train["z"]), "val_pairs": None if val is None else len(val["z"]),
-                 "window_stride": window_stride, "probe_particles": probe_particles,
-                 "with_state": with_state},
-        "optim": {"steps": steps, "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
-                  "loss": loss, "seed": seed},
+        "data": {"path": str(Path(data_dir).resolve()), "split": c.split, "val_split": c.val_split,
+                 "pairs": len(train), "val_pairs": None if val is None else len(val),
+                 "window_stride": c.window_stride, "probe_particles": c.probe_particles,
+                 "with_state": c.with_state},
+        "optim": {"steps": c.steps, "batch_size": c.batch_size, "lr": c.lr,
+                  "weight_decay": c.weight_decay, "loss": c.loss, "seed": c.seed},
     }
     if probe_cfg is not None:
         meta["particle_mapping"] = probe_cfg.to_dict()
 
     def save_fn(step: int, record: dict) -> None:
         if val is not None:
-            extra.update(val_const_loss=val_const,
-                         val_policy_loss=loss_on({**val, "z": val["z_policy"]}))
+            extra.update(val_const_loss=val_const, val_policy_loss=loss_on(val, val.z_policy))
         weights = {"mapping": net.state_dict(), "world": world.state_dict()}
         if probe_net is not None:  # kept: the controller can map imagined particle changes with it
             weights["particle_mapping"] = probe_net.state_dict()
         save_policy(out, "lpwm", weights, dict(meta, train={**record, **extra}))
 
-    result = fit(step_fn, steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=ckpt_every,
-                 progress=progress, desc="mapping")
+    result = fit(step_fn, c.steps, save_fn=save_fn, val_fn=val_fn, ckpt_every=c.ckpt_every,
+                 progress=c.progress, desc="mapping")
     result.extra = dict(extra)
     return result
 

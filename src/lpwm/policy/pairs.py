@@ -5,10 +5,12 @@ with Latent Particle World Models"; docs/reference.md §10).
 
     states = encode_states(world, images_of(frames, "cpu"))      # {key: [B*V, F, ...]}
     z = inverse_latent_actions(world, states, goal_proj)         # [B*V, F-1, M+1, d_c]
-    pairs = latent_action_pairs(world, "data/pusher", "train")   # {"z": [S, N, d_c], "actions": [S, A]}
+    pairs = latent_action_pairs(world, "data/pusher", "train")   # LatentActionPairs: .z, .actions
 """
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -18,6 +20,59 @@ from lpwm.nn.goal_attention import STATE_DIM, particle_state  # noqa: F401 (re-e
 from lpwm.progress import progress_bar
 
 STATE_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")  # ContextModule order
+
+
+@dataclass
+class LatentActionPairs:
+    """The (latent action, action) pairs of a split (`latent_action_pairs`), on the CPU.
+
+    S pairs, N = V*(M+1) latent-action tokens per pair (views major), E episodes. Always:
+    z float [S, N, d_c] (the inverse head's means; with latents="policy" the latent policy's)
+    and actions float [S, A]. The others are None unless asked for:
+
+    - z_policy [S, N, d_c]: the latent policy's means beside the inverse ones (latents="both");
+    - particles [S, V*M, 6]: the encoder's view of each transition (`particle_changes`; particles);
+    - state [S, N, 3]: the particle states at t (`particle_state`; state);
+    - h [S, N, D] and z_logvar [S, N, d_c]: the context backbone's output at t and the inverse
+      head's log-variances (prior_inputs);
+    - goal_proj [E, N, D] and episode long [S]: the goal tokens once per episode and each pair's
+      episode (prior_inputs with a goal-conditioned model).
+    """
+
+    z: torch.Tensor
+    actions: torch.Tensor
+    z_policy: Optional[torch.Tensor] = None
+    particles: Optional[torch.Tensor] = None
+    state: Optional[torch.Tensor] = None
+    h: Optional[torch.Tensor] = None
+    z_logvar: Optional[torch.Tensor] = None
+    goal_proj: Optional[torch.Tensor] = None
+    episode: Optional[torch.Tensor] = None
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The tensors present, by field name (what the pairs cache stores)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if getattr(self, f.name) is not None}
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, torch.Tensor], where: str) -> "LatentActionPairs":
+        """The inverse of `tensors`; ValueError naming `where` for names that are no field or
+        when z or actions is missing."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(tensors) - names)
+        missing = [k for k in ("z", "actions") if k not in tensors]
+        if unknown or missing:
+            raise ValueError(f"{where}: not latent-action pairs (unknown tensors {unknown}, "
+                             f"missing {missing})")
+        return cls(**tensors)
+
+    def goal_tokens(self, idx: torch.Tensor) -> Optional[torch.Tensor]:
+        """Goal tokens [len(idx), N, D] of the pairs idx, None without goal tokens."""
+        return None if self.goal_proj is None else self.goal_proj[self.episode[idx]]
+
 
 # ------------------------------------------------------------------------- frozen LPWM helpers
 
@@ -118,7 +173,7 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
                         batch_windows: int = 64, device="cpu", progress: bool = True,
                         max_gb: float = 4.0, latents: str = "inverse",
                         particles: bool = False, state: bool = False,
-                        prior_inputs: bool = False) -> dict[str, torch.Tensor]:
+                        prior_inputs: bool = False) -> LatentActionPairs:
     """(latent action, action) pairs of a split, from the frozen LPWM.
 
     Each episode is encoded once (posterior means); the context module then runs on every
@@ -127,18 +182,17 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
     latents: "inverse" (the inverse head's means, what the mapping network learns from),
     "policy" (the latent policy's means p(z_c^t | z^<=t, goal), which see frames <= t only:
     how well the mapping decodes them measures the controller's proposals offline), or "both"
-    (the inverse latents as "z" and the policy's as "z_policy", from the same pass).
-    particles: also return "particles" float [S, V*M, 6], the encoder's view of each pair's
-    transition per particle (`particle_changes`), for the particle probe of `train_mapping`.
-    state: also return "state" float [S, V*(M+1), 3], the particle states at t of each pair
-    (`particle_state`), for a mapping network with `state_dim=3`.
-    prior_inputs: also return "h" float [S, V*(M+1), D], the context backbone's output at t
-    (what the latent policy's head reads, `LatentActionModule.features`), and "z_logvar", the
-    inverse head's log-variances beside "z" (`lpwm.policy.grounding`); needs latents "inverse"
-    or "both" and a model without `ctx_pool`. For a goal-conditioned model it adds the goal
-    tokens once per episode, "goal_proj" float [E, V*(M+1), D] (`project_goal`, view-major),
-    and each pair's episode, "episode" long [S] (what `GoalAttention` reads).
-    Returns {"z": float [S, V*(M+1), d_c], "actions": float [S, A]} on the CPU.
+    (the inverse latents as `z` and the policy's as `z_policy`, from the same pass).
+    particles: also `particles`, the encoder's view of each pair's transition per particle
+    (`particle_changes`), for the particle probe of `train_mapping`.
+    state: also `state`, the particle states at t of each pair (`particle_state`), for a
+    mapping network with `state_dim=3`.
+    prior_inputs: also `h`, the context backbone's output at t (what the latent policy's head
+    reads, `LatentActionModule.features`), and `z_logvar`, the inverse head's log-variances
+    beside `z` (`lpwm.policy.grounding`); needs latents "inverse" or "both" and a model
+    without `ctx_pool`. For a goal-conditioned model it adds the goal tokens once per episode,
+    `goal_proj` (`project_goal`, view-major), and each pair's `episode` (what `GoalAttention`
+    reads). Returns the `LatentActionPairs` (its docstring gives the shapes) on the CPU.
     """
     if latents not in ("inverse", "policy", "both"):
         raise ValueError(f"latents={latents!r}: expected 'inverse', 'policy' or 'both'")
@@ -204,21 +258,15 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
             acts.append(torch.stack([actions[o:o + W - 1] for o in offs])[m])
     if not acts:
         raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")
-    if latents == "policy":
-        out = {"z": torch.cat(zps), "actions": torch.cat(acts)}
-    else:
-        out = {"z": torch.cat(zs), "actions": torch.cat(acts)}
-        if latents == "both":
-            out["z_policy"] = torch.cat(zps)
-    if particles:
-        out["particles"] = torch.cat(parts)
-    if state:
-        out["state"] = torch.cat(sts)
-    if prior_inputs:
-        out["h"], out["z_logvar"] = torch.cat(hs), torch.cat(lvs)
-        if gps:
-            out["goal_proj"], out["episode"] = torch.stack(gps), torch.cat(eps)
-    return out
+    def cat(parts: list, asked: bool = True) -> Optional[torch.Tensor]:
+        return torch.cat(parts) if asked else None
+
+    return LatentActionPairs(
+        z=cat(zps if latents == "policy" else zs), actions=cat(acts),
+        z_policy=cat(zps, latents == "both"), particles=cat(parts, particles),
+        state=cat(sts, state), h=cat(hs, prior_inputs), z_logvar=cat(lvs, prior_inputs),
+        goal_proj=torch.stack(gps) if prior_inputs and gps else None,
+        episode=cat(eps, prior_inputs and bool(gps)))
 
 
 def particle_changes(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:

@@ -28,7 +28,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from lpwm.policy.pairs import latent_action_pairs
+from lpwm.policy.pairs import LatentActionPairs, latent_action_pairs
 from lpwm.policy.store import state_bytes
 
 CONTENT_ARGS = ("latents", "particles", "state", "prior_inputs")  # kwargs that change the pairs
@@ -84,10 +84,10 @@ def pairs_key(model, data_dir, split: str, window_stride: int, device="cpu", **k
 
 
 def cached_pairs(cache_dir: Optional[str | Path], model, data_dir, split: str = "train",
-                 window_stride: int = 1, log=print, **kwargs) -> dict[str, torch.Tensor]:
+                 window_stride: int = 1, log=print, **kwargs) -> LatentActionPairs:
     """`latent_action_pairs(model, data_dir, split, window_stride, **kwargs)`, read from
     `cache_dir` when an earlier call with the same key wrote it there, else computed and
-    written there; without `cache_dir`, computed. Returns the same dict of CPU tensors."""
+    written there; without `cache_dir`, computed. Returns the same pairs (CPU tensors)."""
     if cache_dir is None:
         return latent_action_pairs(model, data_dir, split, window_stride, **kwargs)
     key = pairs_key(model, data_dir, split, window_stride, **kwargs)
@@ -101,12 +101,13 @@ def cached_pairs(cache_dir: Optional[str | Path], model, data_dir, split: str = 
             stored = (f.metadata() or {}).get("key")
         if stored == text:
             log(f"latent actions ({split}): read from the cache {path}")
-            return load_file(str(path))
+            return LatentActionPairs.from_tensors(load_file(str(path)), str(path))
         log(f"pairs cache {path}: made for another key; recomputing and replacing it")
     out = latent_action_pairs(model, data_dir, split, window_stride, **kwargs)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    save_file({k: v.contiguous() for k, v in out.items()}, str(tmp), metadata={"key": text})
+    save_file({k: v.contiguous() for k, v in out.tensors().items()}, str(tmp),
+              metadata={"key": text})
     os.replace(tmp, path)
     log(f"latent actions ({split}): cached in {path}")
     return out
