@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 # devices
 
 
-def resolve_device(spec: str | torch.device = "auto", what: str = "device",
+def resolve_device(spec: str | torch.device = "auto", what: str = "--device",
                    local_rank: Optional[int] = None, world_size: int = 1) -> torch.device:
     """The device `spec` names, checked against this machine.
 

@@ -270,7 +270,7 @@ def build_policy(args):
     from lpwm.policy.store import read_policy_meta
     from lpwm.utils import resolve_device
 
-    device = resolve_device(args.device, "--device")
+    device = resolve_device(args.device)
     if args.baseline in ("random", "expert"):
         desc = {"kind": args.baseline}
         if args.policy is not None:
@@ -350,7 +350,7 @@ def run_diagnose(args) -> int:
     if meta["kind"] != "lpwm":
         raise ValueError(f"{args.policy} holds a {meta['kind']!r} policy; diagnose needs an lpwm "
                          "policy (`lpwm policy train`)")
-    device = resolve_device(args.device, "--device")
+    device = resolve_device(args.device)
     world, mapping, _ = load_lpwm_policy(args.policy, device)
     probe = load_particle_mapping(args.policy, device) if "particle_mapping" in meta else None
     gcbc = GCBCPolicy.load(args.gcbc, device).net if args.gcbc else None
