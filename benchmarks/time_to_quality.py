@@ -118,7 +118,8 @@ def measure(model, data: Path, cfg, eval_episodes: int) -> dict:
 
 def train_world(world: str, args, work: Path) -> list[dict]:
     import torch
-    from lpwm.config import apply_overrides, get_preset
+    from lpwm.config import apply_overrides
+    from lpwm.presets import get_preset
     from lpwm.train.trainer import Trainer
 
     data = make_data(world, args.size, args.episodes, work)

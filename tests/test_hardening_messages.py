@@ -4,8 +4,6 @@ generate's inputs and sizes, eval's arguments, and outputs in unwritable places.
 from __future__ import annotations
 
 import json
-import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -114,9 +112,7 @@ def test_a_broken_state_json_is_named_by_train_resume(tmp_path, case, capsys, mo
     run = tmp_path / "run"
     make_trainer(run, standin_config(steps=2)).fit()
     state_path = _edit_state(run, edit)
-    world_model = types.ModuleType("lpwm.world_model")
-    world_model.build_model = lambda cfg: StandInModel()
-    monkeypatch.setitem(sys.modules, "lpwm.world_model", world_model)
+    monkeypatch.setattr("lpwm.models.build_model", lambda cfg: StandInModel())
     monkeypatch.setattr("lpwm.train.trainer.Trainer._datasets",
                         lambda self, *a: (_tiny_windows(), None, _tiny_collate()))
     monkeypatch.setattr("lpwm.train.trainer.Trainer._check_data_fits", lambda self, frames: None)

@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import types
 from pathlib import Path
 
 import pytest
@@ -217,10 +216,10 @@ class Fragile(StandInModel):
             loss = loss * float("nan")
         return CrashIfNonFinite.apply(loss), logs
 
-import lpwm.world_model
+import lpwm.models
 from lpwm.cli import main
 
-lpwm.world_model.build_model = lambda cfg: Fragile(image=cfg.particles.image_size)
+lpwm.models.build_model = lambda cfg: Fragile(image=cfg.particles.image_size)
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -275,9 +274,8 @@ def test_a_lost_checkpoint_index_is_rebuilt_and_the_resume_stays_exact(tmp_path,
 def test_a_full_disk_during_a_checkpoint_stops_in_one_line(tmp_path, monkeypatch, capsys):
     from lpwm.data.generators.balls import tiny_dataset
 
-    world_model = types.ModuleType("lpwm.world_model")
-    world_model.build_model = lambda cfg: StandInModel(image=cfg.particles.image_size)
-    monkeypatch.setitem(sys.modules, "lpwm.world_model", world_model)
+    monkeypatch.setattr("lpwm.models.build_model",
+                        lambda cfg: StandInModel(image=cfg.particles.image_size))
     data = tiny_dataset(tmp_path / "data", episodes=4, frames=6, image_size=16)
     real_save = ck.save_file
 
