@@ -435,6 +435,53 @@ def test_context_kl_warmup_ramps_the_scale_in_ten_stages(tmp_path):
         standin_config(context_kl_warmup=-1)
 
 
+class _StandInRecordingStatic(StandInModel):
+    """The stand-in that records n_static_frames and ctx_kl_scale of every loss call."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen: list[tuple[int, float]] = []
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        self.seen.append((loss_cfg.n_static_frames, loss_cfg.ctx_kl_scale))
+        return super().compute_loss(batch, loss_cfg, warmup)
+
+
+def test_static_steps_give_every_frame_the_static_loss_first(tmp_path):
+    model = _StandInRecordingStatic()
+    cfg = standin_config(steps=6, static_steps=3, context_kl_warmup=5)
+    horizon = cfg.model.world.horizon
+    make_trainer(tmp_path / "a", cfg, model=model).fit()
+    statics = [n for n, _ in model.seen]
+    assert statics == [horizon + 1] * 3 + [cfg.loss.n_static_frames] * 3
+    # the context KL warm-up still counts from the start of the run
+    assert [s for _, s in model.seen] == pytest.approx([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
+    assert cfg.loss.n_static_frames == 1  # the run's config is not changed
+    with pytest.raises(ConfigError, match="static_steps must be >= 0"):
+        standin_config(static_steps=-1)
+
+
+def test_static_loss_has_no_dynamics_or_context_terms():
+    """n_static_frames = T + 1: every frame's static ELBO, no dynamics KL, no context KL."""
+    from dataclasses import replace
+
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
+    from lpwm.types import Batch
+
+    torch.manual_seed(0)
+    cfg = get_preset("tiny")
+    model = build_model(cfg.model)
+    frames = torch.randint(0, 255, (2, cfg.model.world.horizon + 1, 1, 32, 32, 3), dtype=torch.uint8)
+    static = replace(cfg.loss, n_static_frames=cfg.model.world.horizon + 1)
+    torch.manual_seed(1)
+    loss, logs = model.compute_loss(Batch(frames=frames), static)
+    assert logs["kl_dyn"] == 0.0 and logs["loss_kl_context"] == 0.0
+    loss.backward()
+    assert all(p.grad is None or not p.grad.any() for p in model.dynamics.parameters())
+    assert any(p.grad is not None and p.grad.any() for p in model.decoder.parameters())
+
+
 def test_ctx_kl_scale_weights_only_the_context_kl():
     """loss = 0.1 * nu * (... + beta_dyn * (kl_dyn + ctx_kl_scale * kl_ctx) + ...)."""
     from dataclasses import replace

@@ -270,10 +270,14 @@ class TrainConfig:
     # (in ten stages) from 0 to beta_dyn * ctx_kl_scale, against an early collapse of the latent
     # actions onto the latent policy's prior; 0 = off
     context_kl_warmup: int = 0
+    # optimizer steps at the start of a run in which every frame of a clip gets the static ELBO
+    # (loss.n_static_frames = T + 1): the particles, background and appearance learn as in
+    # single-image DLP before the dynamics and context losses start; 0 = off
+    static_steps: int = 0
 
     def validate(self, prefix: str) -> None:
         _positive(self, prefix, ["steps", "grad_accum", "log_every", "ckpt_every"])
-        for name in ("transparency_warmup", "context_kl_warmup"):
+        for name in ("transparency_warmup", "context_kl_warmup", "static_steps"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{prefix}.{name} must be >= 0")
         if self.lr <= 0:

@@ -220,9 +220,11 @@ class Trainer:
         forward: nn.Module = _LossModule(self.model, self.cfg.loss)
         self._loss_module = forward
         if self.info.distributed:
+            # the static stage's loss leaves the dynamics and context modules without gradients
+            unused = find_unused_parameters or (tc.static_steps > self.step)
             self._ddp = DistributedDataParallel(
                 forward, device_ids=[self.device.index] if self._cuda else None,
-                find_unused_parameters=find_unused_parameters)
+                find_unused_parameters=unused)
             forward = self._ddp
         self._forward = torch.compile(forward) if tc.compile else forward
 
@@ -503,13 +505,18 @@ class Trainer:
         return mean, {k: v / accum for k, v in logs_sum.items()}
 
     def _loss_cfg_at(self, step: int) -> LossConfig:
-        """The loss config of optimizer step `step` (0-based): during `train.context_kl_warmup`
-        the context KL's scale rises in ten equal stages (few distinct values, for compile)."""
-        warm, base = self.cfg.train.context_kl_warmup, self.cfg.loss
-        if step >= warm:
-            return base
-        stage = math.floor(10 * step / warm) / 10
-        return replace(base, ctx_kl_scale=base.ctx_kl_scale * stage)
+        """The loss config of optimizer step `step` (0-based). During `train.static_steps` every
+        frame of a clip gets the static ELBO (n_static_frames = T + 1: a single-frame DLP stage,
+        no dynamics or context loss); during `train.context_kl_warmup` the context KL's scale
+        rises in ten equal stages (few distinct values, for compile)."""
+        tc, cfg = self.cfg.train, self.cfg.loss
+        if step < tc.static_steps:
+            cfg = replace(cfg, n_static_frames=self.cfg.model.world.horizon + 1)
+        warm = tc.context_kl_warmup
+        if step < warm:
+            stage = math.floor(10 * step / warm) / 10
+            cfg = replace(cfg, ctx_kl_scale=cfg.ctx_kl_scale * stage)
+        return cfg
 
     def _reset_window(self) -> None:
         self._win_losses: list[torch.Tensor] = []
