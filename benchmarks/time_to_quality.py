@@ -120,6 +120,7 @@ def train_world(world: str, args, work: Path) -> list[dict]:
     import torch
     from lpwm.config import apply_overrides
     from lpwm.presets import get_preset
+    from lpwm.train.checkpoint import CheckpointManager
     from lpwm.train.trainer import Trainer
 
     data = make_data(world, args.size, args.episodes, work)
@@ -138,7 +139,8 @@ def train_world(world: str, args, work: Path) -> list[dict]:
             tr = Trainer.resume(run, progress=False, tensorboard=False)
         tr.fit()
         cpu += time.process_time() - c0
-        state = json.loads(next((run / "checkpoints").glob("step_*/state.json")).read_text())
+        last = CheckpointManager(run / "checkpoints").path("last")
+        state = json.loads((last / "state.json").read_text())
         row = {"world": world, "size": args.size, "recipe": args.recipe, "seed": args.seed,
                "step": tr.step, "train_min": round(state.get("elapsed_s", 0.0) / 60, 2),
                "cpu_min": round(cpu / 60, 2), "threads": torch.get_num_threads()}

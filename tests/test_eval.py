@@ -384,3 +384,21 @@ def test_generate_with_actions_and_goal(conditioned, tmp_path, capsys):
     rc = lpwm_main(["generate", str(run), "--image", str(tmp_path / "start.png"), "--cond", "1",
                     "--horizon", "4", "--out", str(out)])
     assert rc == 2 and "actions" in capsys.readouterr().err
+
+
+def test_eval_cli_discovery_matches_the_library(setup, tmp_path, capsys):
+    """--discovery adds lpwm.eval.discovery's numbers (here on the generated balls) to the JSON
+    and the table."""
+    from lpwm.eval.discovery import object_discovery
+
+    run, data = setup
+    out = tmp_path / "results.json"
+    rc = lpwm_main(["eval", str(run), "--data", str(data), "--cond", str(COND), "--pred", str(PRED),
+                    "--out", str(out), "--no-progress", "--no-lpips", "--discovery"])
+    assert rc == 0
+    assert "object discovery:" in capsys.readouterr().out
+    got = json.loads(out.read_text())["discovery"]
+    model, _ = load_micro(run)
+    expected = object_discovery(model, data, split="test")
+    assert got == pytest.approx(expected.to_dict())
+    assert got["objects"] > 0 and 0 <= got["found"] <= 1

@@ -59,6 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="torchvision VGG16 weights for LPIPS (default: $LPWM_LPIPS_TRUNK or the torch hub "
                         "cache, downloaded there when missing and online)")
     p.add_argument("--seed", type=int, default=0, help="seed of the FVD samples")
+    p.add_argument("--discovery", action="store_true",
+                   help="also measure object discovery (generated data whose generator can redraw "
+                        "its objects: balls, sprites, physics2d, obj3d; lpwm.eval.discovery)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run_eval)
 
@@ -148,6 +151,12 @@ def run_eval(args: argparse.Namespace) -> int:
     results = evaluate(model, args.data, settings, device=device, progress=not args.no_progress,
                        log=lambda s: print(s, file=sys.stderr))
     results = {**checkpoint_info(args.checkpoint, args.which), **results}
+    if args.discovery:
+        from lpwm.eval.discovery import object_discovery
+
+        found = object_discovery(model, args.data, split=args.split,
+                                 max_episodes=args.max_episodes, device=device)
+        results["discovery"] = found.to_dict()
     print(format_table(results))
     if args.out is not None:
         print(f"results written to {save_results(results, args.out)}")

@@ -119,6 +119,9 @@ def object_discovery(model, data: str | Path, split: str = "test", max_episodes:
     min_pixels: an object counts in a frame when at least this many of its pixels are visible
     (default 3 at 32x32, scaled with the image area); max_episodes: 0 = all.
     """
+    if not callable(getattr(model, "decode_selected", None)):
+        raise DiscoveryUnavailable(f"{type(model).__name__} has no particles, so object discovery "
+                                   "does not apply")
     info = split_info(data, split)
     entries = info["episodes"][:max_episodes or None]
     size = int(info["height"])

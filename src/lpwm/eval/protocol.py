@@ -416,6 +416,12 @@ def format_table(results: dict) -> str:
         lines.append("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
+    d = results.get("discovery")
+    if d is not None:
+        lines.append(f"object discovery: {100 * d['found']:.1f}% of {d['objects']} visible objects "
+                     f"have an active particle within {d['tol_px']:g} px; foreground IoU "
+                     f"{d['fg_iou']:.3f}; {d['active_per_frame']:.1f} active particles per frame "
+                     f"for {d['objects_per_frame']:.1f} objects")
     for note in results.get("notes", []):
         lines.append(f"note: {note}")
     return "\n".join(lines)
