@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNDecoder
 from lpwm.nn.layers import mlp2
-from lpwm.particles.spatial import channels_last, run_cnn
+from lpwm.particles.spatial import run_cnn
 
 
 class _LatentToMap(nn.Module):
@@ -104,9 +104,8 @@ def to_rgb(x: torch.Tensor, normalize_rgb: bool) -> torch.Tensor:
 
 
 def _decoder_cnn(cnn: nn.Module, h: torch.Tensor) -> torch.Tensor:
-    """A decoder CNN on channels_last (float32 too: its rounding stays after the states, where
-    the golden rollouts are not sensitive to it), float32 output."""
-    return run_cnn(cnn, channels_last(h))
+    """A decoder CNN (`run_cnn`: channels_last, float32 output)."""
+    return run_cnn(cnn, h)
 
 
 def _pixel_centres(size: int, like: torch.Tensor) -> torch.Tensor:

@@ -4,11 +4,11 @@ Coordinates are (y, x) in [-1, 1] (row first), as in the reference; `grid_sample
 so every grid is flipped at the last moment. All samplers are bilinear with
 align_corners=False, like the reference's `affine_grid`/`grid_sample` spatial transformer.
 
-`run_cnn` runs the particle CNNs: on channels_last where that is allowed (oneDNN convolutions
-run 25-40% faster on it; in float32 the encoders keep NCHW, whose rounding the golden checks
-were recorded with), in bf16 or float32 under autocast, and optionally recomputing their
-activations in backward (`set_cnn_recompute`), which trades one more forward of the CNNs for
-about a gigabyte of a training step's memory.
+`run_cnn` runs the particle CNNs: on channels_last (oneDNN's convolutions on it are 25-45%
+faster than on NCHW for the glimpse and patch CNNs, whose images are small and many; the golden
+checks hold on it, docs/performance.md), in bf16 or float32 under autocast, and optionally
+recomputing their activations in backward (`set_cnn_recompute`), which trades one more forward
+of the CNNs for about a gigabyte of a training step's memory.
 """
 from __future__ import annotations
 
@@ -71,17 +71,16 @@ CPU_BF16_CNNS = True
 def run_cnn(cnn: nn.Module, x: torch.Tensor, float32: bool = False) -> torch.Tensor:
     """cnn(x) [N, C, H, W] for the particle CNNs, always returning float32.
 
-    Outside autocast it is plain `cnn(x)` on x's own layout (float32 keeps the kernels the
-    reference checks were recorded with); the decoders pass channels_last inputs.
-    Under autocast (fast mode) the input goes channels_last, and the CNN runs in bf16 except
+    The input goes channels_last (a copy unless it has that layout already). Under autocast
+    (fast mode) the CNN runs in bf16 except
     with `float32` (CNNs whose outputs make discrete choices) or on CPU while
     `CPU_BF16_CNNS` is False. When `set_cnn_recompute` switched the CNN on and autograd is
     recording, its inner activations are not kept for backward but recomputed there
     (torch.utils.checkpoint: the same kernels on the same inputs, the same values).
     """
     dev = x.device.type
+    x = channels_last(x)
     if torch.is_autocast_enabled(dev):
-        x = channels_last(x)
         if float32 or (dev == "cpu" and not CPU_BF16_CNNS):
             with torch.autocast(dev, enabled=False):
                 return _run(cnn, x.float()).float()
