@@ -52,7 +52,7 @@ from lpwm.config import ParticleConfig, WorldConfig
 from lpwm.nn.goal_attention import GoalAttentionStack, particle_state
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.tokens import ParticleTokenProjection, TokenPool, patch_origins, split_text
-from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
+from lpwm.nn.transformer import KVCache, ModulationCache, SpatioTemporalTransformer
 
 
 @dataclass
@@ -221,27 +221,43 @@ class LatentActionModule(nn.Module):
 
     def features(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None, lang=None,
                  goal_proj: Optional[torch.Tensor] = None, cache: Optional[KVCache] = None,
-                 lang_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+                 lang_mask: Optional[torch.Tensor] = None, last_only: bool = False,
+                 mod_cache: Optional[ModulationCache] = None) -> torch.Tensor:
         """The shared backbone's output tokens h [B, F, V*n (+K), D] for per-view tokens
-        x [B*V, F, n, D], which both heads read (`decode`)."""
+        x [B*V, F, n, D], which both heads read (`decode`). last_only: only the last frame's
+        [B, 1, V*n (+K), D]; mod_cache: AdaLN modulations kept across calls whose condition
+        (goal, language, no actions) stays the same (`lpwm.nn.transformer.ModulationCache`)."""
         x, c, key_mask = self.condition(x, actions, lang, goal_proj, lang_mask)
-        return self.pte(x, c, cache, key_mask=key_mask)
+        return self.pte(x, c, cache, key_mask=key_mask, last_only=last_only,
+                        mod_cache=self._mod_cache(mod_cache, actions))
+
+    def _mod_cache(self, mod_cache: Optional[ModulationCache], actions) -> Optional[ModulationCache]:
+        """The cache only holds while the condition does not depend on the frames: not with
+        action conditioning, whose projection enters it per frame."""
+        return mod_cache if actions is None or self.action_proj is None else None
 
     def run(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None, lang=None,
             goal_proj: Optional[torch.Tensor] = None, cache: Optional[KVCache] = None,
             lang_mask: Optional[torch.Tensor] = None,
-            state: Optional[torch.Tensor] = None) -> ContextOut:
-        """One causal pass over per-view tokens x [B*V, F, n, D] (`forward` of the subclasses)."""
-        return self.decode(self.features(x, actions, lang, goal_proj, cache, lang_mask), goal_proj,
-                           state)
+            state: Optional[torch.Tensor] = None, last_only: bool = False,
+            mod_cache: Optional[ModulationCache] = None) -> ContextOut:
+        """One causal pass over per-view tokens x [B*V, F, n, D] (`forward` of the subclasses);
+        with last_only the heads read only the last frame (fields [B*V, 1, ...])."""
+        h = self.features(x, actions, lang, goal_proj, cache, lang_mask, last_only, mod_cache)
+        if last_only and state is not None:
+            state = state[:, -1:]
+        return self.decode(h, goal_proj, state)
 
     def run_step(self, x: torch.Tensor, cache: KVCache, actions: Optional[torch.Tensor] = None,
                  lang=None, goal_proj: Optional[torch.Tensor] = None,
                  lang_mask: Optional[torch.Tensor] = None,
-                 state: Optional[torch.Tensor] = None) -> ContextOut:
+                 state: Optional[torch.Tensor] = None,
+                 mod_cache: Optional[ModulationCache] = None) -> ContextOut:
         """`run` for one new frame x [B*V, 1, n, D] after the frames held in `cache`."""
         x, c, key_mask = self.condition(x, actions, lang, goal_proj, lang_mask, start=cache.length)
-        return self.decode(self.pte.step(x, c, cache, key_mask=key_mask), goal_proj, state)
+        h = self.pte.step(x, c, cache, key_mask=key_mask,
+                          mod_cache=self._mod_cache(mod_cache, actions))
+        return self.decode(h, goal_proj, state)
 
 
 class ContextModule(LatentActionModule):
@@ -289,7 +305,8 @@ class ContextModule(LatentActionModule):
                 actions: Optional[torch.Tensor] = None, lang=None,
                 goal_proj: Optional[torch.Tensor] = None,
                 cache: Optional[KVCache] = None,
-                lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
+                lang_mask: Optional[torch.Tensor] = None, last_only: bool = False,
+                mod_cache: Optional[ModulationCache] = None) -> ContextOut:
         """Latent actions for F <= T+1 frames (one causal pass).
 
         Particles as in `tokens` ([B*V, F, ...], views inner). actions: [B*V, F, action_dim]
@@ -297,22 +314,26 @@ class ContextModule(LatentActionModule):
         `lpwm.nn.tokens.TextTokens` (embeddings + padding mask), the same at every frame (only
         the first ``language_max_len`` tokens are used); lang_mask: bool [B, K], True = a real
         token (overrides the TextTokens mask). goal_proj: [B*V, 1, M+1, D] from
-        `project_goal`. cache: an empty `KVCache` to fill for `step`.
+        `project_goal`. cache: an empty `KVCache` to fill for `step`. last_only: only the last
+        frame's latent actions (fields [B*V, 1, ...]; rollouts past the window); mod_cache: see
+        `features`.
         Returns `ContextOut` with [B*V, F, M+1, d_c] fields ([B*V, F, 1, d_c] with ctx_pool).
         """
         return self.run(self.tokens(pos, scale, transp, depth, feat, bg), actions, lang,
-                        goal_proj, cache, lang_mask, self.head_state(pos, transp))
+                        goal_proj, cache, lang_mask, self.head_state(pos, transp), last_only,
+                        mod_cache)
 
     def step(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
              depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, cache: KVCache,
              actions: Optional[torch.Tensor] = None, lang=None,
              goal_proj: Optional[torch.Tensor] = None,
-             lang_mask: Optional[torch.Tensor] = None) -> ContextOut:
+             lang_mask: Optional[torch.Tensor] = None,
+             mod_cache: Optional[ModulationCache] = None) -> ContextOut:
         """`forward` for one new frame ([B*V, 1, ...]) after the frames held in `cache`
         (a `KVCache()` to start); equals the last frame of `forward` over all frames.
         The frame index is cache.length, so rebuild the cache when a window slides."""
         return self.run_step(self.tokens(pos, scale, transp, depth, feat, bg), cache, actions,
-                             lang, goal_proj, lang_mask, self.head_state(pos, transp))
+                             lang, goal_proj, lang_mask, self.head_state(pos, transp), mod_cache)
 
     def head_state(self, pos: torch.Tensor, transp: torch.Tensor) -> Optional[torch.Tensor]:
         """The particle state [B*V, F, M+1, 3] that the goal-attention head reads (None without

@@ -135,9 +135,11 @@ class LatentDynamicsBase(nn.Module):
         return x, c + pe
 
     def backbone(self, x: torch.Tensor, z_context: torch.Tensor,
-                 cache: Optional[KVCache] = None) -> torch.Tensor:
-        """Teacher-forced pass: [B*V, T, n, D] tokens -> [B*V, T, n, D] outputs (views split)."""
-        h = self.transformer(*self.condition(x, z_context), cache)
+                 cache: Optional[KVCache] = None, last_only: bool = False) -> torch.Tensor:
+        """Teacher-forced pass: [B*V, T, n, D] tokens -> [B*V, T, n, D] outputs (views split);
+        last_only: only the last frame's outputs [B*V, 1, n, D]
+        (`SpatioTemporalTransformer.forward`)."""
+        h = self.transformer(*self.condition(x, z_context), cache, last_only=last_only)
         return split_views(h, self.n_views) if self.n_views > 1 else h
 
     def backbone_step(self, x: torch.Tensor, z_context: torch.Tensor,
@@ -208,16 +210,20 @@ class DynamicsModule(LatentDynamicsBase):
 
     def forward(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
                 depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor,
-                z_context: torch.Tensor, cache: Optional[KVCache] = None) -> DynamicsOut:
+                z_context: torch.Tensor, cache: Optional[KVCache] = None,
+                last_only: bool = False) -> DynamicsOut:
         """Teacher-forced prior: frames 0..T-1 in, predictions for frames 1..T out.
 
         pos, scale: [B*V, T, M, 2]; transp, depth: [B*V, T, M, 1]; feat: [B*V, T, M, d_obj];
         bg: [B*V, T, d_bg]; z_context: [B*V, T, M+1, d_c] (or [B*V, T, 1, d_c], a global latent
         action), index j = the latent action j -> j+1. T <= horizon. cache: an empty `KVCache`
-        to fill for `step`. Returns `DynamicsOut` whose index j is the prior of frame j+1.
+        to fill for `step`. Returns `DynamicsOut` whose index j is the prior of frame j+1;
+        with last_only only the prior after the last frame (time axis of length 1, equal to
+        ``forward(...).last()``; rollouts past the window).
         """
         x = self.particle_tokens(pos, scale, transp, depth, feat, bg)
-        return self.decode(self.backbone(x, z_context, cache), pos)
+        h = self.backbone(x, z_context, cache, last_only)
+        return self.decode(h, pos[:, -1:] if last_only else pos)
 
     def step(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
              depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, z_context: torch.Tensor,

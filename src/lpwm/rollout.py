@@ -27,7 +27,7 @@ import torch
 
 from lpwm.nn.tokens import TextTokens, split_text
 
-from lpwm.nn.transformer import KVCache
+from lpwm.nn.transformer import KVCache, ModulationCache
 from lpwm.utils import sample_gauss
 
 # state order of ContextModule / DynamicsModule, and of the decoder
@@ -166,20 +166,25 @@ def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lan
 
     gts = {k: getattr(gt, k) for k in _KEYS}
     ctx_cache, ctx_lo = KVCache(), 0  # in policy mode: frames [ctx_lo, ctx_lo + length) of hist
+    # the context's condition (embeddings, goal, language) is the same in every call of this
+    # rollout (with actions the module does not use it), so its AdaLN modulations are reused
+    mods = ModulationCache()
     if mode == "latent_action":
         # one causal pass over the ground-truth prefix gives every window that starts at 0
         n_pre = min(T + 1, n_total)
-        c0 = ctx(*frames(gts, 0, n_pre), actions=acts(0, n_pre), lang=lang, goal_proj=goal_proj)
+        c0 = ctx(*frames(gts, 0, n_pre), actions=acts(0, n_pre), lang=lang, goal_proj=goal_proj,
+                 mod_cache=mods)
     else:
         c0 = ctx(*frames(hist, 0, cond), actions=acts(0, cond), lang=lang, goal_proj=goal_proj,
-                 cache=ctx_cache if cond < T else None)
+                 cache=ctx_cache if cond < T else None, mod_cache=mods)
     mu, lv = c0.post_mu, c0.post_logvar
     z_ctx = mu.new_empty(mu.shape[0], n_total - 1, *mu.shape[2:])
     z_ctx[:, :cond - 1] = sample_gauss(mu[:, :cond], lv[:, :cond], deterministic)[:, 1:cond]
     steps = range(cond - 1, n_total - 1)
     if mode == "latent_action":
         slid = [n for n in steps if n + 1 > T]  # windows [n+1-T, n+2), all T+1 frames long
-        s_mu, s_lv = _gt_windows(model, gts, [n + 1 - T for n in slid], actions, lang, goal_proj)
+        s_mu, s_lv = _gt_windows(model, gts, [n + 1 - T for n in slid], actions, lang, goal_proj,
+                                 mods)
         for n in steps:  # in order, so the draws match the plain loop's
             if n + 1 > T:
                 i = n - slid[0]
@@ -197,29 +202,32 @@ def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lan
                 c = c0
             elif lo == ctx_lo and ctx_cache.length == n - lo:
                 c = ctx.step(*frames(hist, n, n + 1), cache=ctx_cache, actions=acts(n, n + 1),
-                             lang=lang, goal_proj=goal_proj)
-            else:
+                             lang=lang, goal_proj=goal_proj, mod_cache=mods)
+            else:  # only the newest frame's latent action is read
                 ctx_cache, ctx_lo = KVCache(), lo
                 c = ctx(*frames(hist, lo, n + 1), actions=acts(lo, n + 1), lang=lang,
-                        goal_proj=goal_proj, cache=ctx_cache if keep else None)
+                        goal_proj=goal_proj, cache=ctx_cache if keep else None, last_only=True,
+                        mod_cache=mods)
             z_ctx[:, n:n + 1] = sample_gauss(c.prior_mu[:, -1:], c.prior_logvar[:, -1:], deterministic)
         if lo == dyn_lo and dyn_cache.length == n - lo:
             d = dyn.step(*frames(hist, n, n + 1), z_ctx[:, n:n + 1], cache=dyn_cache)
         else:
             dyn_cache, dyn_lo = KVCache(), lo
             d = dyn(*frames(hist, lo, n + 1), z_ctx[:, lo:n + 1],
-                    cache=dyn_cache if keep else None).last()
+                    cache=dyn_cache if keep else None, last_only=True)
         for k, t in _new_frame(d).items():
             hist[k][:, n + 1] = t[:, 0]
     return hist, z_ctx
 
 
-def _gt_windows(model, gts, starts, actions, lang, goal_proj):
+def _gt_windows(model, gts, starts, actions, lang, goal_proj,
+                mods: Optional[ModulationCache] = None):
     """Inverse-head latent actions of the last frame of the ground-truth windows
-    [lo, lo + T + 1) for lo in `starts`, batched (views stay inner in the batch).
+    [lo, lo + T + 1) for lo in `starts`, batched (views stay inner in the batch; only the last
+    frame is computed past the backbone's last keys and values).
 
-    gts: states {key: [B*V, F, ...]}. Returns (mu, logvar), each [B*V, len(starts), M+1, d_c]
-    (empty along dim 1 when there are no windows).
+    gts: states {key: [B*V, F, ...]}; mods: the rollout's `ModulationCache`. Returns (mu,
+    logvar), each [B*V, len(starts), M+1, d_c] (empty along dim 1 when there are no windows).
     """
     T = model.cfg.world.horizon
     v = model.cfg.particles.n_views
@@ -246,7 +254,7 @@ def _gt_windows(model, gts, starts, actions, lang, goal_proj):
             lg = TextTokens(lg, msk[:bv // v].repeat_interleave(w, 0))
         c = model.context(*(windows(gts[k]) for k in _KEYS),
                           actions=None if actions is None else windows(actions), lang=lg,
-                          goal_proj=gp)
+                          goal_proj=gp, last_only=True, mod_cache=mods)
 
         def last(t):  # [B*w*V, length, M+1, d] -> [B*V, w, M+1, d]
             t = t[:, -1].reshape(bv // v, w, v, *t.shape[2:]).transpose(1, 2)
