@@ -90,3 +90,78 @@ def test_errors():
         rollout(model, torch.rand(1, 5, 3, 32, 32), 5, 2, "policy", True, None, None, None)
     with pytest.raises(ValueError, match="needs 6"):
         rollout(model, torch.rand(1, 3, 3, 32, 32), 2, 4, "latent_action", True, None, None, None)
+
+
+def _transformer_inputs(b=2, t=5, n=6, d=16, seed=0):
+    from lpwm.nn.transformer import SpatioTemporalTransformer
+    torch.manual_seed(seed)
+    tr = SpatioTemporalTransformer(d, 2, 2, block_size=8, out_dim=3).eval()
+    with torch.no_grad():  # AdaLN-Zero starts as the identity: make every block do something
+        for name, p in tr.named_parameters():
+            if "c_proj" in name:
+                p.add_(0.1 * torch.randn_like(p))
+    return tr, torch.randn(b, t, n, d), torch.randn(1, 1, n, d)
+
+
+def test_last_only_equals_the_last_frame_of_the_full_pass():
+    from lpwm.nn.transformer import KVCache
+    tr, x, c = _transformer_inputs()
+    full_cache, last_cache = KVCache(), KVCache()
+    with torch.no_grad():
+        full = tr(x, c, cache=full_cache)
+        last = tr(x, c, cache=last_cache, last_only=True)
+    assert last.shape == (2, 1, 6, 3)
+    torch.testing.assert_close(last, full[:, -1:], rtol=1e-5, atol=1e-6)
+    for a, b in zip(full_cache.keys + full_cache.values, last_cache.keys + last_cache.values):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)  # every frame's keys/values
+
+
+def test_a_broadcast_condition_equals_the_expanded_one():
+    tr, x, c = _transformer_inputs()
+    with torch.no_grad():
+        torch.testing.assert_close(tr(x, c), tr(x, c.expand(2, 5, 6, 16).clone()),
+                                   rtol=1e-5, atol=1e-6)
+
+
+def test_modulation_cache_reuses_modulations_of_the_same_window():
+    from lpwm.nn.transformer import ModulationCache
+    tr, x, c = _transformer_inputs()
+    mc = ModulationCache()
+    with torch.no_grad():
+        plain = tr(x, c)
+        first = tr(x, c, mod_cache=mc)
+        again = tr(x + 1, c, mod_cache=mc)  # new tokens, the same condition and window
+        assert len(mc.entries) == 1
+        torch.testing.assert_close(first, plain, rtol=0, atol=0)
+        torch.testing.assert_close(again, tr(x + 1, c), rtol=0, atol=0)
+        tr(x[:, :3], c, mod_cache=mc)  # another length: its own entry
+        assert len(mc.entries) == 2
+
+
+def test_frame_plus_position_modulations_equal_the_modulations():
+    from lpwm.nn.transformer import Modulations
+    tr, x, _ = _transformer_inputs()
+    c = torch.randn(2, 5, 6, 16)  # a condition that differs per frame, as the dynamics'
+    with torch.no_grad():
+        ref = tr.modulations(c, 2, 5)
+        split = tr.frame_modulations(c) + tr.position_modulations(2, 5)
+        for a, b in zip(ref.blocks, split.blocks):
+            for u, v in zip(a, b):
+                torch.testing.assert_close(v, u, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(split.head, ref.head, rtol=1e-5, atol=1e-6)
+        parts = [tr.frame_modulations(c[:, i:i + 1]) for i in range(5)]
+        joined = Modulations.cat(parts)
+        torch.testing.assert_close(joined.head, tr.frame_modulations(c).head, rtol=1e-5, atol=1e-6)
+
+
+def test_context_with_actions_does_not_use_the_modulation_cache():
+    from lpwm.nn.transformer import ModulationCache
+    model = _model(action_dim=3)
+    ctx = model.context
+    m = ctx.n_particles
+    states = (torch.rand(2, 3, m, 2), torch.rand(2, 3, m, 2), torch.rand(2, 3, m, 1),
+              torch.rand(2, 3, m, 1), torch.rand(2, 3, m, 4), torch.rand(2, 3, 4))
+    mc = ModulationCache()
+    with torch.no_grad():
+        ctx(*states, actions=torch.randn(2, 3, 3), mod_cache=mc)
+    assert not mc.entries

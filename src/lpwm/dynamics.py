@@ -33,7 +33,7 @@ from lpwm.config import ParticleConfig, WorldConfig
 from lpwm.context import additive_frame_embedding, merge_views, split_views
 from lpwm.nn.layers import mlp2
 from lpwm.nn.tokens import ParticleTokenProjection, patch_origins
-from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
+from lpwm.nn.transformer import KVCache, Modulations, SpatioTemporalTransformer
 from lpwm.particles.model import beta_from_logit
 
 
@@ -140,6 +140,14 @@ class LatentDynamicsBase(nn.Module):
         last_only: only the last frame's outputs [B*V, 1, n, D]
         (`SpatioTemporalTransformer.forward`)."""
         h = self.transformer(*self.condition(x, z_context), cache, last_only=last_only)
+        return split_views(h, self.n_views) if self.n_views > 1 else h
+
+    def backbone_mods(self, x: torch.Tensor, mods: Modulations,
+                      cache: Optional[KVCache] = None, last_only: bool = False) -> torch.Tensor:
+        """`backbone` (or `backbone_step` with a filled cache) on tokens and modulations already
+        conditioned (`condition`, then the transformer's `frame_modulations` +
+        `position_modulations`): x [B, T, V*n, D] -> [B*V, T or 1, n, D]."""
+        h = self.transformer.run(x, mods, cache, last_only=last_only)
         return split_views(h, self.n_views) if self.n_views > 1 else h
 
     def backbone_step(self, x: torch.Tensor, z_context: torch.Tensor,

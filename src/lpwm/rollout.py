@@ -15,8 +15,15 @@ the window is recomputed in full, exactly as the reference does (there is no exa
 a frame's hidden state at every layer depends on its position). In "latent_action" mode the
 ground-truth frames are encoded once; the inverse head's windows that start at frame 0 are all
 prefixes of one sequence, so a single causal pass gives all of them, and the sliding windows
-(all T+1 frames long) are batched into a few calls. ``use_cache=False`` runs the plain loop
-(the reference's order of work) and gives the same result up to float rounding.
+(all T+1 frames long) are batched into a few calls. Past the window three things cut the
+recomputation without changing what is computed: only the newest frame goes through the last
+block's temporal sub-block and the heads (`SpatioTemporalTransformer.forward(last_only=True)`;
+the other frames' keys and values are still needed); the context's AdaLN modulations, which
+depend only on the embeddings, goal and language, are computed once per window shape
+(`ModulationCache`); and each frame's dynamics tokens and the latent-action part of its
+modulations are computed once (`_DynamicsFrames`; the temporal embedding's part is added per
+window). ``use_cache=False`` runs the plain loop (the reference's order of work) and gives the
+same result up to float rounding.
 """
 from __future__ import annotations
 
@@ -27,7 +34,7 @@ import torch
 
 from lpwm.nn.tokens import TextTokens, split_text
 
-from lpwm.nn.transformer import KVCache, ModulationCache
+from lpwm.nn.transformer import KVCache, ModulationCache, Modulations
 from lpwm.utils import sample_gauss
 
 # state order of ContextModule / DynamicsModule, and of the decoder
@@ -193,7 +200,7 @@ def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lan
                 m, v = mu[:, n + 1:n + 2], lv[:, n + 1:n + 2]
             z_ctx[:, n:n + 1] = sample_gauss(m, v, deterministic)
 
-    dyn_cache, dyn_lo = KVCache(), 0
+    dyn_cache, dyn_lo, dyn_in = KVCache(), 0, _DynamicsFrames(dyn, T)
     for n in steps:
         lo = max(0, n + 1 - T)
         keep = lo == 0 and n + 1 < T  # the next window starts at 0 too: the cache stays valid
@@ -209,15 +216,56 @@ def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lan
                         goal_proj=goal_proj, cache=ctx_cache if keep else None, last_only=True,
                         mod_cache=mods)
             z_ctx[:, n:n + 1] = sample_gauss(c.prior_mu[:, -1:], c.prior_logvar[:, -1:], deterministic)
+        for j in range(lo, n + 1):  # the conditioning frames, then each new one
+            if j not in dyn_in.tokens:
+                dyn_in.add(j, frames(hist, j, j + 1), z_ctx[:, j:j + 1])
         if lo == dyn_lo and dyn_cache.length == n - lo:
-            d = dyn.step(*frames(hist, n, n + 1), z_ctx[:, n:n + 1], cache=dyn_cache)
-        else:
+            d = dyn_in.run(n, n + 1, dyn_cache, hist["z_pos"][:, n:n + 1])
+        else:  # only the prior after the newest frame is read
             dyn_cache, dyn_lo = KVCache(), lo
-            d = dyn(*frames(hist, lo, n + 1), z_ctx[:, lo:n + 1],
-                    cache=dyn_cache if keep else None, last_only=True)
+            d = dyn_in.run(lo, n + 1, dyn_cache if keep else None, hist["z_pos"][:, n:n + 1],
+                           last_only=True)
         for k, t in _new_frame(d).items():
             hist[k][:, n + 1] = t[:, 0]
     return hist, z_ctx
+
+
+class _DynamicsFrames:
+    """The dynamics' inputs of each frame of a rollout, computed once: its tokens and the part
+    of every AdaLN modulation that comes from its latent action (`SpatioTemporalTransformer.
+    frame_modulations`). A window then costs the transformer alone: the temporal embedding's
+    part of the modulations, which depends on the position the window gives a frame, is
+    added per window (c_proj is linear: equal to c_proj of the summed condition up to float
+    rounding). Frames that fell out of the window are dropped."""
+
+    def __init__(self, dyn, window: int):
+        self.dyn, self.window = dyn, window
+        self.tokens: dict[int, torch.Tensor] = {}
+        self.latents: dict[int, torch.Tensor] = {}
+        self.mods: dict[int, object] = {}
+
+    def add(self, n: int, states: list[torch.Tensor], z_ctx: torch.Tensor) -> None:
+        """Frame n: its states [B*V, 1, ...] (order `_KEYS`) and latent action [B*V, 1, ·, d_c]."""
+        tok = self.dyn.particle_tokens(*states)
+        self.tokens[n], self.latents[n] = tok, z_ctx
+        self.mods[n] = self.dyn.transformer.frame_modulations(self.dyn.condition(tok, z_ctx)[1])
+        for old in [k for k in self.tokens if k <= n - self.window]:
+            del self.tokens[old], self.latents[old], self.mods[old]
+
+    def run(self, lo: int, hi: int, cache: Optional[KVCache], pos: torch.Tensor,
+            last_only: bool = False):
+        """The dynamics on frames [lo, hi) (one frame after a filled `cache`): `DynamicsOut`.
+        pos: positions of the last frame [B*V, 1, M, 2] (for ``predict_delta``)."""
+        dyn = self.dyn
+        start = cache.length if cache is not None else 0
+        span = range(lo, hi)
+        x = torch.cat([self.tokens[j] for j in span], 1)
+        z = torch.cat([self.latents[j] for j in span], 1)
+        x = dyn.condition(x, z, start=start)[0]  # views merged, additive frame embeddings
+        mods = Modulations.cat([self.mods[j] for j in span])
+        mods = mods + dyn.transformer.position_modulations(start, hi - lo)
+        h = dyn.backbone_mods(x, mods, cache, last_only=last_only)
+        return dyn.decode(h if last_only or hi - lo == 1 else h[:, -1:], pos)
 
 
 def _gt_windows(model, gts, starts, actions, lang, goal_proj,

@@ -206,6 +206,19 @@ class Modulations:
     blocks: list[tuple[torch.Tensor, torch.Tensor]]
     head: torch.Tensor
 
+    def _map(self, fn, *others: "Modulations") -> "Modulations":
+        blocks = [tuple(fn(*ts) for ts in zip(pair, *(o.blocks[i] for o in others)))
+                  for i, pair in enumerate(self.blocks)]
+        return Modulations(blocks, fn(self.head, *(o.head for o in others)))  # type: ignore[arg-type]
+
+    def __add__(self, other: "Modulations") -> "Modulations":
+        return self._map(torch.add, other)
+
+    @staticmethod
+    def cat(parts: list["Modulations"]) -> "Modulations":
+        """Concatenate along the frame axis (dim 1)."""
+        return parts[0]._map(lambda *ts: torch.cat(ts, 1), *parts[1:])
+
 
 @dataclass
 class ModulationCache:
@@ -291,6 +304,32 @@ class SpatioTemporalTransformer(nn.Module):
         if cache is not None:
             cache.entries[key] = mods
         return mods
+
+    def frame_modulations(self, c: torch.Tensor) -> Modulations:
+        """The modulations of a condition c [B, T, N, D] *without* the temporal embedding
+        (c_proj(c), biases included). c_proj is linear, so adding `position_modulations`
+        gives `modulations(c, start, t)` up to float rounding: a rollout computes a frame's
+        part once and reuses it at every position a sliding window gives the frame."""
+        return Modulations([blk.modulations(c) for blk in self.blocks], self.head.c_proj(c))
+
+    def position_modulations(self, start: int, t: int) -> Modulations:
+        """The temporal embedding's part of the modulations of frames start..start+t-1:
+        c_proj's weights (no bias) applied to it, [1, t, 1, 6D] per block ([1, t, 1, 2D] head)."""
+        pos_t = self._condition(t, None, start)
+
+        def lin(layer: nn.Linear) -> torch.Tensor:
+            return F.linear(pos_t, layer.weight)
+        return Modulations([(lin(b.spatio_block.c_proj), lin(b.temp_block.c_proj))
+                            for b in self.blocks], lin(self.head.c_proj))
+
+    def run(self, x: torch.Tensor, mods: Modulations, cache: Optional[KVCache] = None,
+            key_mask: Optional[torch.Tensor] = None, last_only: bool = False) -> torch.Tensor:
+        """`forward` (an empty or no cache) or `step` (a filled cache, one frame) with the
+        modulations given: x [B, T, N, D], mods of frames cache.length.. (`modulations`, or
+        `frame_modulations` + `position_modulations`). Returns [B, T or 1, N, out_dim]."""
+        if cache is not None and cache.length and x.shape[1] != 1:
+            raise ValueError("run() extends a filled cache by one frame only")
+        return self._run(x, mods, cache, key_mask, last_only)
 
     def _run(self, x: torch.Tensor, mods: Modulations, cache: Optional[KVCache],
              key_mask: Optional[torch.Tensor], last_only: bool) -> torch.Tensor:
