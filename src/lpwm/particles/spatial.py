@@ -6,9 +6,9 @@ align_corners=False, like the reference's `affine_grid`/`grid_sample` spatial tr
 
 `run_cnn` runs the particle CNNs: on channels_last (oneDNN's convolutions on it are 25-45%
 faster than on NCHW for the glimpse and patch CNNs, whose images are small and many; the golden
-checks hold on it, docs/performance.md), in bf16 or float32 under autocast, and optionally
-recomputing their activations in backward (`set_cnn_recompute`), which trades one more forward
-of the CNNs for about a gigabyte of a training step's memory.
+checks hold on it, docs/performance.md), in bf16 or float32 under autocast, and keeping for
+backward only what `set_cnn_memory` says: by default the convolutions' outputs alone
+(`lpwm.nn.lean_cnn`, bit-identical gradients).
 """
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
+
+from lpwm.nn.lean_cnn import lean_forward
 
 
 def spatial_softmax(heatmap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -74,9 +76,9 @@ def run_cnn(cnn: nn.Module, x: torch.Tensor, float32: bool = False) -> torch.Ten
     The input goes channels_last (a copy unless it has that layout already). Under autocast
     (fast mode) the CNN runs in bf16 except
     with `float32` (CNNs whose outputs make discrete choices) or on CPU while
-    `CPU_BF16_CNNS` is False. When `set_cnn_recompute` switched the CNN on and autograd is
-    recording, its inner activations are not kept for backward but recomputed there
-    (torch.utils.checkpoint: the same kernels on the same inputs, the same values).
+    `CPU_BF16_CNNS` is False. While autograd records, the stack keeps what its
+    `set_cnn_memory` mode says for backward (default "lean"); every mode gives the same
+    values and gradients.
     """
     dev = x.device.type
     x = channels_last(x)
@@ -87,23 +89,47 @@ def run_cnn(cnn: nn.Module, x: torch.Tensor, float32: bool = False) -> torch.Ten
     return _run(cnn, x).float()
 
 
+CNN_MEMORY_MODES = ("lean", "keep", "recompute")
+
+
 def _run(cnn: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    if getattr(cnn, "recompute", False) and torch.is_grad_enabled():
+    mode = getattr(cnn, "memory", "lean")
+    if not torch.is_grad_enabled() or mode == "keep":
+        return cnn(x)
+    if mode == "lean" and torch.is_autocast_enabled(x.device.type):
+        return cnn(x)  # bf16 activations: half the memory already; lean runs float32 only
+    if mode == "recompute":
         return checkpoint(cnn, x, use_reentrant=False)
-    return cnn(x)
+    out = lean_forward(cnn, x)
+    return cnn(x) if out is None else out
 
 
-def set_cnn_recompute(model: nn.Module, on: bool = True) -> int:
-    """Switch activation recomputation on (or off) for every CNN stack (`CNNEncoder`,
-    `CNNDecoder`) in `model`; returns how many were set. A training step then keeps about
-    1 GB less at bench-small (batch 4) for about 15% more time (docs/performance.md)."""
+def set_cnn_memory(model: nn.Module, mode: str) -> int:
+    """How every CNN stack (`CNNEncoder`, `CNNDecoder`) in `model` keeps its activations for
+    backward; returns how many stacks were set. The gradients are bit-identical in every mode.
+
+    - "lean" (the default): only the convolutions' outputs; GroupNorm, GELU and the paddings
+      are recomputed from them in backward (`lpwm.nn.lean_cnn`; float32 plain stacks only:
+      residual stacks and bf16 autocast keep everything): about 40% of the memory for one
+      more pass of the element-wise work;
+    - "keep": everything autograd keeps (the reference's behaviour);
+    - "recompute": only each stack's input and output; the whole stack runs again in
+      backward (torch.utils.checkpoint): the least memory, one more forward of the CNNs.
+    """
     from lpwm.nn.cnn import CNNDecoder, CNNEncoder
+    if mode not in CNN_MEMORY_MODES:
+        raise ValueError(f"CNN memory mode {mode!r}: expected one of {CNN_MEMORY_MODES}")
     n = 0
     for m in model.modules():
         if isinstance(m, (CNNEncoder, CNNDecoder)):
-            m.recompute = bool(on)
+            m.memory = mode
             n += 1
     return n
+
+
+def set_cnn_recompute(model: nn.Module, on: bool = True) -> int:
+    """`set_cnn_memory(model, "recompute")`, or back to the default "lean" with on=False."""
+    return set_cnn_memory(model, "recompute" if on else "lean")
 
 
 def extract_patches(x: torch.Tensor, patch_size: int) -> torch.Tensor:
