@@ -158,8 +158,12 @@ def _rollout_fn(model, clip, horizon: int, mode: str, device, run_mode: str, use
 def measure(args) -> dict:
     """One measurement in this process (the subprocess side of `main`)."""
     import torch
-    from lpwm.models import build_model
-    from lpwm.presets import get_preset
+    try:
+        from lpwm.models import build_model
+        from lpwm.presets import get_preset
+    except ImportError:  # an older lpwm (PYTHONPATH at an export of an earlier commit)
+        from lpwm.config import get_preset  # type: ignore[no-redef]
+        from lpwm.world_model import build_model  # type: ignore[no-redef]
     from lpwm.types import Batch
 
     torch.set_num_threads(args.threads)

@@ -65,9 +65,9 @@ def test_residual_and_reflect_stacks_are_not_lean():
 
 
 def test_model_training_step_is_identical_in_every_memory_mode():
-    from lpwm.config import get_preset
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
     from lpwm.types import Batch
-    from lpwm.world_model import build_model
     cfg = get_preset("tiny")
     s, t = cfg.model.particles.image_size, cfg.model.world.horizon
     torch.manual_seed(0)
