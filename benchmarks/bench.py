@@ -225,8 +225,11 @@ def measure(args) -> dict:
         def fn():
             with _autocast(device, args.mode):
                 e = model.encode(x, deterministic=True)
-                r = model.decode_selected(e.z_pos, e.z_scale, e.z_feat, e.z_transp, e.z_depth,
-                                          e.z_bg, e.render_idx)
+                if hasattr(e, "state"):  # trees with lpwm.types.ParticleState
+                    r = model.decode_selected(e.state, e.render_idx)
+                else:  # older trees take the six tensors in the decoder's order
+                    r = model.decode_selected(e.z_pos, e.z_scale, e.z_feat, e.z_transp,
+                                              e.z_depth, e.z_bg, e.render_idx)
             return r.rec
     elif args.name in ("rollout-policy", "rollout-gt"):
         model.eval()

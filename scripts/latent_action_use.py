@@ -49,19 +49,15 @@ def measure(world, cfg, batch) -> dict[str, dict[str, float]]:
     valid = batch.valid.repeat_interleave(v, 0) if batch.valid is not None else None
     goal = batch.goal_images().flatten(0, 1) if cfg.model.world.goal_condition else None
     post = world.encode(x)
-    rend = world.decode_selected(post.z_pos, post.z_scale, post.z_feat, post.z_transp,
-                                 post.z_depth, post.z_bg, post.render_idx)
+    rend = world.decode_selected(post.state, post.render_idx)
     gp = world.goal_projection(goal) if goal is not None else None
-    ctx = world.context(post.z_pos, post.z_scale, post.z_transp, post.z_depth, post.z_feat,
-                        post.z_bg, goal_proj=gp)
+    ctx = world.context(post.state, goal_proj=gp)
     feeds = {"inverse": sample_gauss(ctx.post_mu, ctx.post_logvar, False)[:, 1:],
              "policy means": ctx.prior_mu[:, :-1],
              "zeros": torch.zeros_like(ctx.post_mu[:, 1:])}
-    t = f - 1
     out = {}
     for name, zc in feeds.items():
-        dyn = world.dynamics(post.z_pos[:, :t], post.z_scale[:, :t], post.z_transp[:, :t],
-                             post.z_depth[:, :t], post.z_feat[:, :t], post.z_bg[:, :t], zc)
+        dyn = world.dynamics(post.state[:, :f - 1], zc)
         wo = WorldOutput(post=post, rec=rend.rec, render=rend, ctx=ctx, dyn=dyn)
         _, logs = elbo(wo, x, cfg.model.particles, cfg.loss, valid=valid,
                        perceptual=world.perceptual(cfg.loss))

@@ -48,24 +48,25 @@ from torch import nn
 
 from lpwm.policy.loop import action_loss
 from lpwm.policy.mapping import load_lpwm_policy
-from lpwm.policy.pairs import (STATE_KEYS, encode_states, goal_images_of, images_of,
+from lpwm.policy.pairs import (encode_states, goal_images_of, images_of,
                                inverse_latent_actions, particle_state, policy_episodes)
 from lpwm.progress import progress_bar
+from lpwm.types import ParticleState
 
 
 @torch.no_grad()
-def policy_means(model, states: dict, goal_proj, n: int) -> torch.Tensor:
-    """The latent policy's means of the transitions 0..n-1 of one sequence ({key: [1, F, ...]}):
+def policy_means(model, states: ParticleState, goal_proj, n: int) -> torch.Tensor:
+    """The latent policy's means of the transitions 0..n-1 of one sequence (a state [1, F, ...]):
     the prior at frame t of a window of at most T frames ending at t (as the pairs of
     `latent_action_pairs` see it). Returns [n, M+1, d_c]."""
     T = model.cfg.world.horizon
-    first = model.context(*(states[k][:, :T] for k in STATE_KEYS), goal_proj=goal_proj).prior_mu[0]
+    first = model.context(states[:, :T], goal_proj=goal_proj).prior_mu[0]
     out = [first[:min(n, T)]]
     if n > T:  # windows t+1-T..t for t = T..n-1, in one batch
         starts = range(1, n - T + 1)
-        win = [torch.cat([states[k][:, s:s + T] for s in starts]) for k in STATE_KEYS]
+        win = ParticleState.cat([states[:, s:s + T] for s in starts], dim=0)
         gp = goal_proj.expand(len(starts), *goal_proj.shape[1:])
-        out.append(model.context(*win, goal_proj=gp).prior_mu[:, -1])
+        out.append(model.context(win, goal_proj=gp).prior_mu[:, -1])
     return torch.cat(out)
 
 
@@ -97,8 +98,8 @@ def transitions(model, data_dir, split: str, stride: int = 1, max_episodes: Opti
         gp = model.goal_projection(goal)
         z = inverse_latent_actions(model, st, gp)[0]  # [real-1, M+1, d_c]
         zp = policy_means(model, st, gp, real - 1)
-        pos, tr, ft = st["z_pos"][0], st["z_transp"][0], st["z_feat"][0]
-        goal_x = torch.cat([g["z_pos"][0, 0], g["z_transp"][0, 0], g["z_feat"][0, 0]], -1)
+        pos, tr, ft = st.pos[0], st.transp[0], st.feat[0]
+        goal_x = torch.cat([g.pos[0, 0], g.transp[0, 0], g.feat[0, 0]], -1)
         t = torch.arange(0, real - 1, stride)
         prev = (t - 1).clamp_min(0)
         out["x"].append(torch.cat([pos[t], tr[t], ft[t], pos[prev], tr[prev],

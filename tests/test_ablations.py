@@ -13,7 +13,8 @@ from lpwm.models import build_model
 from lpwm.nn.tokens import TokenPool
 from lpwm.nn.transformer import KVCache
 
-from test_conditioning import _one_thread, perturb, random_batch, small_model_config, train_steps  # noqa: F401
+from test_conditioning import (_one_thread, _particles, perturb, random_batch,  # noqa: F401
+                              small_model_config, train_steps)
 
 
 def _modules(n_views: int = 1, **world):
@@ -22,13 +23,6 @@ def _modules(n_views: int = 1, **world):
     ctx = perturb(ContextModule(cfg.particles, cfg.world)).eval()
     dyn = perturb(DynamicsModule(cfg.particles, cfg.world)).eval()
     return cfg, ctx, dyn
-
-
-def _parts(bv: int, f: int, m: int = 16):
-    g = torch.Generator().manual_seed(0)
-    return [torch.randn(bv, f, m, 2, generator=g), torch.randn(bv, f, m, 2, generator=g),
-            torch.rand(bv, f, m, 1, generator=g), torch.randn(bv, f, m, 1, generator=g),
-            torch.randn(bv, f, m, 4, generator=g), torch.randn(bv, f, 4, generator=g)]
 
 
 def test_token_pool():
@@ -48,16 +42,16 @@ def test_token_pool():
 def test_global_latent_actions(pool, n_views):
     cfg, ctx, dyn = _modules(n_views, ctx_pool=pool)
     bv = 2 * n_views
-    parts = _parts(bv, 4)
-    out = ctx(*parts)
+    state = _particles(bv, 4)
+    out = ctx(state)
     for f in ("post_mu", "post_logvar", "prior_mu", "prior_logvar"):
         assert getattr(out, f).shape == (bv, 4, 1, cfg.world.context_dim), f
     if n_views > 1:  # one latent action for the whole multi-view frame
         assert torch.equal(out.post_mu[0], out.post_mu[1])
     # the dynamics broadcasts a global latent action to every particle (and the background)
     z = out.post_mu[:, 1:]
-    d_global = dyn(*[p[:, :3] for p in parts], z)
-    d_tokens = dyn(*[p[:, :3] for p in parts], z.expand(-1, -1, 17, -1))
+    d_global = dyn(state[:, :3], z)
+    d_tokens = dyn(state[:, :3], z.expand(-1, -1, 17, -1))
     assert torch.allclose(d_global.pos_mu, d_tokens.pos_mu, atol=1e-6)
     assert torch.allclose(d_global.bg_mu, d_tokens.bg_mu, atol=1e-6)
 
@@ -97,22 +91,22 @@ def test_additive_position_embeddings():
         assert emb.requires_grad and emb.shape[1] == tr.block_size
     # perturb() skipped the frozen AdaLN frame embedding: it stays zero
     assert ctx.pte.pos_embed_t_embedding.abs().sum() == 0
-    parts, acts = _parts(4, 4), torch.randn(4, 4, 2)
-    x, c, _ = ctx.condition(ctx.tokens(*parts), actions=acts)
-    x0, _, _ = ctx.condition(ctx.tokens(*parts))
+    state, acts = _particles(4, 4), torch.randn(4, 4, 2)
+    x, c, _ = ctx.condition(ctx.tokens(state), actions=acts)
+    x0, _, _ = ctx.condition(ctx.tokens(state))
     assert torch.allclose(x, x0)  # actions only condition AdaLN; embeddings are in the tokens
     # the KV-cache step matches the full pass (the additive frame index follows the cache)
-    full = ctx(*parts, actions=acts)
+    full = ctx(state, actions=acts)
     cache = KVCache()
     for t in range(4):
-        one = ctx.step(*[p[:, t:t + 1] for p in parts], cache, actions=acts[:, t:t + 1])
+        one = ctx.step(state[:, t:t + 1], cache, actions=acts[:, t:t + 1])
         assert torch.allclose(one.prior_mu[:, 0], full.prior_mu[:, t], atol=1e-5)
     z = full.post_mu[:, 1:]
-    dfull = dyn(*[p[:, :3] for p in parts], z)
+    dfull = dyn(state[:, :3], z)
     cache = KVCache()
-    dyn(*[p[:, :1] for p in parts], z[:, :1], cache=cache)
+    dyn(state[:, :1], z[:, :1], cache=cache)
     for t in range(1, 3):
-        one = dyn.step(*[p[:, t:t + 1] for p in parts], z[:, t:t + 1], cache)
+        one = dyn.step(state[:, t:t + 1], z[:, t:t + 1], cache)
         assert torch.allclose(one.pos_mu[:, 0], dfull.pos_mu[:, t], atol=1e-5)
 
 

@@ -22,7 +22,7 @@ from lpwm.config import LossConfig, ModelConfig, ParticleConfig, WorldConfig
 from lpwm.context import ContextModule
 from lpwm.models import build_model
 from lpwm.nn.transformer import KVCache
-from lpwm.types import Batch
+from lpwm.types import Batch, ParticleState
 from lpwm.world_model import WorldModel
 
 
@@ -122,11 +122,14 @@ def _language_context(padding_mask: bool, n_views: int = 1) -> ContextModule:
     return perturb(ContextModule(cfg.particles, cfg.world)).eval()
 
 
-def _particles(bv: int, f: int, m: int = 16, seed: int = 0) -> list[torch.Tensor]:
+def _particles(bv: int, f: int, m: int = 16, seed: int = 0) -> ParticleState:
     g = torch.Generator().manual_seed(seed)
-    return [torch.randn(bv, f, m, 2, generator=g), torch.randn(bv, f, m, 2, generator=g),
-            torch.rand(bv, f, m, 1, generator=g), torch.randn(bv, f, m, 1, generator=g),
-            torch.randn(bv, f, m, 4, generator=g), torch.randn(bv, f, 4, generator=g)]
+    return ParticleState(pos=torch.randn(bv, f, m, 2, generator=g),
+                         scale=torch.randn(bv, f, m, 2, generator=g),
+                         transp=torch.rand(bv, f, m, 1, generator=g),
+                         depth=torch.randn(bv, f, m, 1, generator=g),
+                         feat=torch.randn(bv, f, m, 4, generator=g),
+                         bg=torch.randn(bv, f, 4, generator=g))
 
 
 def _text(k_real=(3, 2), k_pad: int = 0, garbage: float = 5.0, seed: int = 0) -> TextTokens:
@@ -150,16 +153,16 @@ def _close(a: torch.Tensor, b: torch.Tensor, tol: float = 1e-5) -> bool:
 @pytest.mark.parametrize("n_views", [1, 2])
 def test_padding_tokens_cannot_change_particle_tokens(n_views):
     ctx = _language_context(True, n_views)
-    parts = _particles(2 * n_views, 4)
-    short = ctx(*parts, lang=_text(k_pad=0))
+    state = _particles(2 * n_views, 4)
+    short = ctx(state, lang=_text(k_pad=0))
     for k_pad, garbage in ((3, 5.0), (5, -7.0)):  # more padding, other padding values
-        long = ctx(*parts, lang=_text(k_pad=k_pad, garbage=garbage))
+        long = ctx(state, lang=_text(k_pad=k_pad, garbage=garbage))
         for f in ("post_mu", "post_logvar", "prior_mu", "prior_logvar"):
             assert _close(getattr(short, f), getattr(long, f)), (f, k_pad)
     # instruction 1 alone, unpadded, gives the same latent actions as inside the padded batch
     t = _text(k_pad=3)
-    alone = ctx(*[p[n_views:] for p in parts], lang=t.embed[1:, :2])
-    assert _close(alone.prior_mu, ctx(*parts, lang=t).prior_mu[n_views:])
+    alone = ctx(state[n_views:], lang=t.embed[1:, :2])
+    assert _close(alone.prior_mu, ctx(state, lang=t).prior_mu[n_views:])
 
 
 @torch.no_grad()
@@ -167,21 +170,21 @@ def test_reference_mode_has_no_mask():
     """language_padding_mask=False is the reference (and the lpwm_language golden case): padded
     tokens take part in attention, so the padding changes the latent actions."""
     ctx = _language_context(False)
-    parts = _particles(2, 4)
-    a = ctx(*parts, lang=_text(k_pad=0)).prior_mu
-    b = ctx(*parts, lang=_text(k_pad=3)).prior_mu
+    state = _particles(2, 4)
+    a = ctx(state, lang=_text(k_pad=0)).prior_mu
+    b = ctx(state, lang=_text(k_pad=3)).prior_mu
     assert not _close(a, b, 1e-3)
 
 
 @torch.no_grad()
 def test_padding_mask_kv_cache_and_explicit_mask():
     ctx = _language_context(True)
-    parts, t = _particles(2, 4), _text(k_pad=2)
-    full = ctx(*parts, lang=t.embed, lang_mask=t.mask)  # explicit mask == TextTokens mask
-    assert _close(full.prior_mu, ctx(*parts, lang=t).prior_mu, 0.0)
+    state, t = _particles(2, 4), _text(k_pad=2)
+    full = ctx(state, lang=t.embed, lang_mask=t.mask)  # explicit mask == TextTokens mask
+    assert _close(full.prior_mu, ctx(state, lang=t).prior_mu, 0.0)
     cache = KVCache()
     for i in range(4):
-        one = ctx.step(*[p[:, i:i + 1] for p in parts], cache, lang=t)
+        one = ctx.step(state[:, i:i + 1], cache, lang=t)
         assert _close(one.post_mu[:, 0], full.post_mu[:, i])
 
 
@@ -317,8 +320,7 @@ def test_goal_conditioned_latent_policy_sampling():
     assert not _close(s1.z_context[:, 1:], r.z_context[:, 1:], 1e-3)
     # the policy prior at the last conditioning frame equals a direct context call
     g = model.encode(clip[:, :2], deterministic=True)
-    c = model.context(g.z_pos, g.z_scale, g.z_transp, g.z_depth, g.z_feat, g.z_bg,
-                      goal_proj=model.goal_projection(goal_a))
+    c = model.context(g.state, goal_proj=model.goal_projection(goal_a))
     assert _close(r.z_context[:, 1], c.prior_mu[:, 1])
 
 

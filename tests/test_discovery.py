@@ -9,6 +9,7 @@ from lpwm.data.format import write_dataset
 from lpwm.data.generators import balls, physics2d, sprites
 from lpwm.data.generators.common import episode_rngs
 from lpwm.eval import discovery
+from lpwm.types import ParticleState
 
 
 def _sprites(n=2, frames=6, size=32, seed=0, **opts):
@@ -102,17 +103,19 @@ class _Oracle(torch.nn.Module):
         self.t += f
         n = st.shape[1]
         transp = torch.full((1, f, n, 1), 1.0 if self.on else 0.0)
-        return SimpleNamespace(z_pos=st[None, :, :, :2], z_scale=st[None, :, :, 4:6],
-                               z_feat=st[None], z_transp=transp, z_depth=transp, z_bg=transp,
+        state = ParticleState(pos=st[None, :, :, :2], scale=st[None, :, :, 4:6], transp=transp,
+                              depth=transp, feat=st[None], bg=transp)
+        return SimpleNamespace(z_pos=state.pos, z_transp=transp, state=state,
                                render_idx=torch.arange(n).expand(1, f, n))
 
-    def decode_selected(self, pos, scale, feat, transp, depth, bg, idx):
+    def decode_selected(self, state, idx):
         from types import SimpleNamespace
 
+        f, k = state.pos.shape[1:3]
         m = torch.from_numpy(sprites.object_masks(self.ep.states, self.ep.meta, 32))
-        m = m[self.t - pos.shape[1]:self.t].float()  # [F, N, H, W]
+        m = m[self.t - f:self.t].float()  # [F, N, H, W]
         n = len(self.ep.meta["shapes"])
-        masks = torch.zeros(1, pos.shape[1], pos.shape[2], 1, 32, 32)
+        masks = torch.zeros(1, f, k, 1, 32, 32)
         masks[0, :, :n, 0] = m * (1.0 if self.on else 0.0)
         return SimpleNamespace(alpha_masks=masks, bg_mask=1 - masks.sum(2).clamp(max=1))
 

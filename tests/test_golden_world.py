@@ -20,10 +20,11 @@ from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
 from lpwm.reference.fixtures import reference_case_dir
 from lpwm.reference.world_keys import (configs_from_model_kwargs, is_world_key,
                                        load_world_weights, map_world_key)
+from lpwm.types import ParticleState
 
 CASES = ["lpwm", "lpwm_action", "lpwm_goal", "lpwm_multiview", "lpwm_language", "lpwm_normrgb",
          "lpwm_resblock", "lpwm_fc_proj"]
-ATTRS = ["z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg"]
+ATTRS = ["z_" + f for f in ParticleState.FIELDS]  # the fixtures' names: z_pos, ..., z_bg
 DYN_FIELDS = ["pos_mu", "pos_logvar", "scale_mu", "scale_logvar", "depth_mu", "depth_logvar",
               "transp_a", "transp_b", "feat_mu", "feat_logvar", "bg_mu", "bg_logvar"]
 TOL = 1e-4
@@ -65,14 +66,18 @@ class Case:
     def inp(self, key: str):
         return torch.from_numpy(self.inputs[key]) if key in self.inputs else None
 
+    def particles(self, prefix: str) -> ParticleState:
+        """The particle state recorded under `prefix` (e.g. "ctx_in/z_pos", ...)."""
+        return ParticleState(*(self.t(prefix + a) for a in ATTRS))
+
     def ctx_inputs(self):
         """(particles of the F frames, conditioning kwargs) exactly as the reference fed them."""
-        parts = [self.t("ctx_in/" + a) for a in ATTRS]
+        z = self.particles("ctx_in/")
         kw = {"actions": self.inp("actions"), "lang": self.inp("lang_embed")}
         if self.wcfg.goal_condition:  # the goal frame is the last one (docs/reference.md §11)
-            kw["goal_proj"] = self.ctx.project_goal(*[p[:, -1:] for p in parts])
-            parts = [p[:, :-1] for p in parts]
-        return parts, kw
+            kw["goal_proj"] = self.ctx.project_goal(z[:, -1:])
+            z = z[:, :-1]
+        return z, kw
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -104,8 +109,8 @@ def test_weights_and_anchors(case):
 
 @torch.no_grad()
 def test_context_golden(case):
-    parts, kw = case.ctx_inputs()
-    out = case.ctx(*parts, **kw)
+    z, kw = case.ctx_inputs()
+    out = case.ctx(z, **kw)
     for field, key in (("post_mu", "post_mu"), ("post_logvar", "post_logvar"),
                        ("post_mu", "z_post"), ("prior_mu", "prior_mu"),
                        ("prior_logvar", "prior_logvar"), ("prior_mu", "z_prior")):
@@ -117,7 +122,7 @@ def test_context_golden(case):
 
 @torch.no_grad()
 def test_dynamics_golden(case):
-    d = case.dyn(*[case.t("dyn_in/" + a) for a in ATTRS], case.t("dyn_in/z_context"))
+    d = case.dyn(case.particles("dyn_in/"), case.t("dyn_in/z_context"))
     for f in DYN_FIELDS:
         assert_close(f"{case.name} dyn/{f}", getattr(d, f), case.out["dyn/" + f])
 
@@ -127,47 +132,50 @@ def test_policy_rollout_steps(case):
     """Each step of the policy rollout (docs/reference.md §5), teacher-forced from the stored history:
     the latent action from the context window and the next frame's dynamics means."""
     r, horizon = case.rollout, case.wcfg.horizon
-    z = [torch.from_numpy(r["policy/" + a]) for a in ATTRS]
+    z = ParticleState(*(torch.from_numpy(r["policy/" + a]) for a in ATTRS))
     zc = torch.from_numpy(r["policy/z_context"])
     acts = case.inp("actions_clip")
     kw = {"lang": case.inp("lang_embed")}
     if case.wcfg.goal_condition:
         kw["goal_proj"] = torch.from_numpy(r["policy/goal_proj"])
-    first = case.ctx(*[p[:, :2] for p in z], actions=None if acts is None else acts[:, :2], **kw)
+    first = case.ctx(z[:, :2], actions=None if acts is None else acts[:, :2], **kw)
     assert_close("policy/z_context[:, 0]", first.post_mu[:, 1], zc[:, 0])
     for n in range(1, zc.shape[1]):
         s = max(0, n + 1 - horizon)
-        hist = [p[:, s:n + 1] for p in z]
-        out = case.ctx(*hist, actions=None if acts is None else acts[:, s:n + 1], **kw)
+        hist = z[:, s:n + 1]
+        out = case.ctx(hist, actions=None if acts is None else acts[:, s:n + 1], **kw)
         assert_close(f"policy/z_context[:, {n}]", out.prior_mu[:, -1], zc[:, n])
-        d = case.dyn(*hist, zc[:, s:n + 1]).last()
+        d = case.dyn(hist, zc[:, s:n + 1]).last()
         transp = (d.transp_a / (d.transp_a + d.transp_b)).unsqueeze(-1)
-        for a, v in zip(ATTRS, (d.pos_mu, d.scale_mu, transp, d.depth_mu, d.feat_mu, d.bg_mu)):
-            assert_close(f"policy/{a}[:, {n + 1}]", v[:, 0], z[ATTRS.index(a)][:, n + 1])
+        new = d.mean()  # the next frame as `lpwm.rollout` generates it
+        for f, v in zip(ParticleState.FIELDS,
+                        (d.pos_mu, d.scale_mu, transp, d.depth_mu, d.feat_mu, d.bg_mu)):
+            assert_close(f"policy/z_{f}[:, {n + 1}]", v[:, 0], getattr(z, f)[:, n + 1])
+            assert torch.equal(getattr(new, f), v), f
 
 
 @torch.no_grad()
 @pytest.mark.parametrize("name", ["lpwm", "lpwm_multiview", "lpwm_language"])
 def test_kv_cache_step_equals_full_pass(name):
     c = load(name)
-    parts, kw = c.ctx_inputs()
-    full = c.ctx(*parts, **kw)
+    z, kw = c.ctx_inputs()
+    full = c.ctx(z, **kw)
     cache = KVCache()
-    for t in range(parts[0].shape[1]):
+    for t in range(z.n_frames):
         acts = None if kw["actions"] is None else kw["actions"][:, t:t + 1]
-        one = c.ctx.step(*[p[:, t:t + 1] for p in parts], cache, actions=acts, lang=kw["lang"],
+        one = c.ctx.step(z[:, t:t + 1], cache, actions=acts, lang=kw["lang"],
                          goal_proj=kw.get("goal_proj"))
         assert_close(f"ctx step {t} post_mu", one.post_mu[:, 0], full.post_mu[:, t], 1e-5)
         assert_close(f"ctx step {t} prior_mu", one.prior_mu[:, 0], full.prior_mu[:, t], 1e-5)
-    dparts = [c.t("dyn_in/" + a) for a in ATTRS] + [c.t("dyn_in/z_context")]
-    dfull = c.dyn(*dparts)
+    dz, dzc = c.particles("dyn_in/"), c.t("dyn_in/z_context")
+    dfull = c.dyn(dz, dzc)
     cache = KVCache()
-    c.dyn(*[p[:, :2] for p in dparts], cache=cache)  # prefill two frames, then step
-    for t in range(2, dparts[0].shape[1]):
-        one = c.dyn.step(*[p[:, t:t + 1] for p in dparts], cache)
+    c.dyn(dz[:, :2], dzc[:, :2], cache=cache)  # prefill two frames, then step
+    for t in range(2, dz.n_frames):
+        one = c.dyn.step(dz[:, t:t + 1], dzc[:, t:t + 1], cache)
         for f in DYN_FIELDS:
             assert_close(f"dyn step {t} {f}", getattr(one, f)[:, 0], getattr(dfull, f)[:, t], 1e-5)
-    assert cache.length == dparts[0].shape[1]
+    assert cache.length == dz.n_frames
 
 
 def _perturbed_transformer(**kw) -> SpatioTemporalTransformer:
@@ -203,10 +211,11 @@ def _tiny_configs(n_views: int = 2) -> tuple[ParticleConfig, WorldConfig]:
     return p, w
 
 
-def _particles(bv: int, t: int, m: int, p: ParticleConfig) -> list[torch.Tensor]:
-    return [torch.randn(bv, t, m, 2), torch.randn(bv, t, m, 2), torch.rand(bv, t, m, 1),
-            torch.randn(bv, t, m, 1), torch.randn(bv, t, m, p.feat_dim),
-            torch.randn(bv, t, p.bg_feat_dim)]
+def _particles(bv: int, t: int, m: int, p: ParticleConfig) -> ParticleState:
+    return ParticleState(pos=torch.randn(bv, t, m, 2), scale=torch.randn(bv, t, m, 2),
+                         transp=torch.rand(bv, t, m, 1), depth=torch.randn(bv, t, m, 1),
+                         feat=torch.randn(bv, t, m, p.feat_dim),
+                         bg=torch.randn(bv, t, p.bg_feat_dim))
 
 
 @torch.no_grad()
@@ -216,14 +225,14 @@ def test_shapes_all_conditionings(n_views):
     ctx, dyn = ContextModule(p, w).eval(), DynamicsModule(p, w).eval()
     b, m, dc = 2, p.n_particles, w.context_dim
     bv = b * n_views
-    parts = _particles(bv, w.horizon + 1, m, p)
-    goal = ctx.project_goal(*[x[:, :1] for x in parts])
+    z = _particles(bv, w.horizon + 1, m, p)
+    goal = ctx.project_goal(z[:, :1])
     assert goal.shape == (bv, 1, m + 1, w.dim)
-    out = ctx(*parts, actions=torch.randn(bv, w.horizon + 1, w.action_dim),
+    out = ctx(z, actions=torch.randn(bv, w.horizon + 1, w.action_dim),
               lang=torch.randn(b, 5, w.language_dim), goal_proj=goal)
     for f in ("post_mu", "post_logvar", "prior_mu", "prior_logvar"):
         assert getattr(out, f).shape == (bv, w.horizon + 1, m + 1, dc), f
-    d = dyn(*[x[:, :w.horizon] for x in parts], out.post_mu[:, 1:])
+    d = dyn(z[:, :w.horizon], out.post_mu[:, 1:])
     shapes = {"pos_mu": 2, "pos_logvar": 2, "scale_mu": 2, "scale_logvar": 2, "depth_mu": 1,
               "depth_logvar": 1, "feat_mu": p.feat_dim, "feat_logvar": p.feat_dim}
     for f, k in shapes.items():

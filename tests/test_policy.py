@@ -83,10 +83,9 @@ def test_inverse_latents_slide_like_the_reference_window():
     states = encode_states(world, x)
     full = inverse_latent_actions(world, states, first=0)
     assert full.shape == (2, 5, 17, 7)
-    head = inverse_latent_actions(world, {k: v[:, :4] for k, v in states.items()})  # one pass
+    head = inverse_latent_actions(world, states[:, :4])  # one pass
     torch.testing.assert_close(full[:, :3], head, atol=1e-5, rtol=1e-5)
-    last = world.context(*(states[k][:, 2:6] for k in ("z_pos", "z_scale", "z_transp", "z_depth",
-                                                       "z_feat", "z_bg"))).post_mu[:, -1]
+    last = world.context(states[:, 2:6]).post_mu[:, -1]
     torch.testing.assert_close(full[:, -1], last, atol=1e-5, rtol=1e-5)
 
 
@@ -150,9 +149,9 @@ def test_particle_changes_follow_the_pairs(dataset):
 
     item = EpisodeDataset(dataset, "val")[0]
     st = encode_states(world, images_of(item["frames"][None], "cpu"))
-    want = particle_changes(st["z_pos"][:, :4], st["z_transp"][:, :4])[0]  # [3, M, 6]
+    want = particle_changes(st.pos[:, :4], st.transp[:, :4])[0]  # [3, M, 6]
     torch.testing.assert_close(pairs.particles[:3], want)
-    torch.testing.assert_close(want[1, :, 2:4], st["z_pos"][0, 2] - st["z_pos"][0, 1])
+    torch.testing.assert_close(want[1, :, 2:4], st.pos[0, 2] - st.pos[0, 1])
 
 
 def test_pair_memory_estimate_counts_what_is_returned(dataset):
@@ -198,9 +197,9 @@ def test_state_aware_mapping_reads_particle_states_at_t(dataset, tmp_path):
 
     item = EpisodeDataset(dataset, "val")[0]
     st = encode_states(world, images_of(item["frames"][None], "cpu"))
-    want = particle_state(st["z_pos"][:, :3], st["z_transp"][:, :3])[0]  # transitions 0->1..2->3
+    want = particle_state(st.pos[:, :3], st.transp[:, :3])[0]  # transitions 0->1..2->3
     torch.testing.assert_close(pairs.state[:3], want)
-    torch.testing.assert_close(want[2, :16, :2], st["z_pos"][0, 2])
+    torch.testing.assert_close(want[2, :16, :2], st.pos[0, 2])
     assert not pairs.state[:, 16].any()  # the background token
 
     net = MappingNetwork(MappingConfig(7, 17, 2, dim=32, heads=2, state_dim=3)).eval()
@@ -235,13 +234,12 @@ def test_controller_gives_a_state_aware_mapping_the_imagined_states():
     with torch.no_grad():
         roll = world.rollout(clip, cond=2, horizon=2, mode="policy", deterministic=True, goal=goal)
         got = rollout_actions(world, roll, 2, "inverse", net)
-        states = {k: getattr(roll, k) for k in ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")}
-        z = inverse_latent_actions(world, states, roll.goal_proj, first=1)
-        state = particle_state(roll.z_pos[:, 1:3], roll.z_transp[:, 1:3])
+        z = inverse_latent_actions(world, roll.state, roll.goal_proj, first=1)
+        state = particle_state(roll.state.pos[:, 1:3], roll.state.transp[:, 1:3])
         want = net(z, state)
     assert got.shape == (1, 2, 2)
     torch.testing.assert_close(got, want)
-    wrong = particle_state(roll.z_pos[:, 2:4], roll.z_transp[:, 2:4])
+    wrong = particle_state(roll.state.pos[:, 2:4], roll.state.transp[:, 2:4])
     assert not torch.allclose(got, net(z, wrong))
 
 
@@ -271,7 +269,7 @@ def test_controller_maps_imagined_particle_changes():
         torch.manual_seed(seed)
         roll = world.rollout(clip, cond=2, horizon=2, mode="policy", deterministic=True,
                              goal=ctrl.goal)
-    want = probe(particle_changes(roll.z_pos[:, 1:], roll.z_transp[:, 1:]))[0]
+    want = probe(particle_changes(roll.state.pos[:, 1:], roll.state.transp[:, 1:]))[0]
     torch.testing.assert_close(torch.from_numpy(plan.actions), want)
     assert not torch.allclose(torch.from_numpy(plan.actions), net(roll.z_context[:, 1:])[0])
 

@@ -58,7 +58,7 @@ def test_diagnose_scores_each_stage_like_a_window_by_window_computation(dataset)
             gp = world.goal_projection(goal)
             z = inverse_latent_actions(world, states, gp, first=1)
             want["real"].append((net(z)[0] - truth).abs().sum(-1).mean())
-            ch = particle_changes(states["z_pos"][:, 1:], states["z_transp"][:, 1:])
+            ch = particle_changes(states.pos[:, 1:], states.transp[:, 1:])
             want["real (particle probe)"].append((probe(ch)[0] - truth).abs().sum(-1).mean())
             roll = world.rollout(clip, cond=2, horizon=2, mode="latent_action", deterministic=True, goal=goal)
             want["imagined, true latent actions"].append(

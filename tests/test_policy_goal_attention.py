@@ -14,7 +14,7 @@ from lpwm.policy.controller import ControllerConfig, LPWMController
 from lpwm.policy.config import GroundingConfig, MappingTrainConfig
 from lpwm.policy.grounding import PriorHead, PriorObjective, batch_of, ground_latent_policy
 from lpwm.policy.mapping import load_lpwm_policy, train_mapping
-from lpwm.policy.pairs import STATE_KEYS, encode_states, latent_action_pairs
+from lpwm.policy.pairs import encode_states, latent_action_pairs
 from policy_micro import SIZE, micro_world, write_micro_dataset
 
 torch.set_num_threads(1)
@@ -37,7 +37,7 @@ def _context_out(world, seed: int = 1, goal_seed: int = 2):
     st = encode_states(world, torch.rand(2, 4, 3, SIZE, SIZE))
     torch.manual_seed(goal_seed)
     gp = world.goal_projection(torch.rand(2, 3, SIZE, SIZE))
-    return world.context(*(st[k] for k in STATE_KEYS), goal_proj=gp)
+    return world.context(st, goal_proj=gp)
 
 
 def test_goal_attention_starts_as_the_identity():

@@ -12,7 +12,7 @@ from lpwm.cli import main as lpwm_main
 from lpwm.policy.config import GroundingConfig, MappingTrainConfig
 from lpwm.policy.grounding import PriorObjective, batch_of, gaussian_kl, ground_latent_policy
 from lpwm.policy.mapping import load_lpwm_policy, train_mapping
-from lpwm.policy.pairs import (STATE_KEYS, encode_states, goal_images_of, images_of,
+from lpwm.policy.pairs import (encode_states, goal_images_of, images_of,
                                latent_action_pairs)
 from lpwm.policy.store import load_policy
 from policy_micro import micro_world, write_micro_dataset
@@ -40,8 +40,8 @@ def test_context_features_are_what_both_heads_read():
     st = encode_states(world, torch.rand(2, 4, 3, 16, 16))
     gp = world.goal_projection(torch.rand(2, 3, 16, 16))
     ctx = world.context
-    want = ctx(*(st[k] for k in STATE_KEYS), goal_proj=gp)
-    h = ctx.features(ctx.tokens(*(st[k] for k in STATE_KEYS)), goal_proj=gp)
+    want = ctx(st, goal_proj=gp)
+    h = ctx.features(ctx.tokens(st), goal_proj=gp)
     assert h.shape == (2, 4, 17, world.cfg.world.dim)
     mu, logvar = ctx.prior_head(h).chunk(2, -1)
     torch.testing.assert_close(mu, want.prior_mu)
@@ -61,7 +61,7 @@ def test_prior_input_pairs_match_a_direct_pass(dataset):
     item = EpisodeDataset(dataset, "val")[0]
     st = encode_states(world, images_of(item["frames"][None, :4], "cpu"))  # the first T+1 frames
     gp = world.goal_projection(goal_images_of(item["goal"][None], "cpu"))
-    c = world.context(*(st[k] for k in STATE_KEYS), goal_proj=gp)
+    c = world.context(st, goal_proj=gp)
     torch.testing.assert_close(pairs.z_logvar[:3], c.post_logvar[0, 1:])
     torch.testing.assert_close(pairs.z[:3], c.post_mu[0, 1:])
     with pytest.raises(ValueError, match="prior_inputs"):

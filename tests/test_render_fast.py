@@ -6,6 +6,7 @@ import torch
 from lpwm.particles.decoder import (ParticleDecoder, box_origins, box_side, composite,
                                     place_glimpses, render_boxes)
 from lpwm.presets import get_preset
+from lpwm.types import ParticleState
 
 
 def _inputs(seed: int, n=3, l=6, s=8, h=32, scale_shift=-1.0, dtype=torch.float32):
@@ -71,16 +72,13 @@ def test_decoder_modes_agree():
     torch.manual_seed(0)
     dec = ParticleDecoder(cfg).eval()
     n, l = 2, cfg.n_render
-    pos = torch.rand(n, l, 2) * 2 - 1
-    scale = torch.randn(n, l, 2) - 1
-    feat = torch.randn(n, l, cfg.feat_dim)
-    transp = torch.rand(n, l, 1)
-    depth = torch.randn(n, l, 1)
-    bg = torch.randn(n, cfg.bg_feat_dim)
+    state = ParticleState(pos=torch.rand(n, l, 2) * 2 - 1, scale=torch.randn(n, l, 2) - 1,
+                          transp=torch.rand(n, l, 1), depth=torch.randn(n, l, 1),
+                          feat=torch.randn(n, l, cfg.feat_dim), bg=torch.randn(n, cfg.bg_feat_dim))
     with torch.no_grad():
-        box = dec(pos, scale, feat, transp, depth, bg)
+        box = dec(state)
         dec.render_mode = "canvas"
-        plain = dec(pos, scale, feat, transp, depth, bg)
+        plain = dec(state)
     for name in ("rec", "alpha_masks", "bg_mask", "fg", "bg", "glimpses"):
         torch.testing.assert_close(getattr(box, name), getattr(plain, name), rtol=1e-6, atol=1e-6)
 

@@ -6,8 +6,8 @@ import torch
 from lpwm.models import build_model
 from lpwm.presets import get_preset
 from lpwm.rollout import rollout
+from lpwm.types import ParticleState
 
-FIELDS = ("frames", "z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg", "z_context")
 
 
 def _model(**world):
@@ -39,8 +39,9 @@ def _compare(model, cond, horizon, mode, deterministic=True, **kw):
     plain = rollout(model, clip, cond, horizon, mode, deterministic, use_cache=False, **kw)
     torch.manual_seed(2)
     cached = rollout(model, clip, cond, horizon, mode, deterministic, use_cache=True, **kw)
-    for f in FIELDS:
-        a, b = getattr(plain, f), getattr(cached, f)
+    for f, a, b in [("frames", plain.frames, cached.frames),
+                    ("z_context", plain.z_context, cached.z_context),
+                    *zip(plain.state.FIELDS, plain.state.tensors(), cached.state.tensors())]:
         assert a.shape == b.shape, f
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=f"{mode} cond={cond}: {f}")
     assert torch.equal(plain.render_idx_generated, cached.render_idx_generated)
@@ -159,9 +160,9 @@ def test_context_with_actions_does_not_use_the_modulation_cache():
     model = _model(action_dim=3)
     ctx = model.context
     m = ctx.n_particles
-    states = (torch.rand(2, 3, m, 2), torch.rand(2, 3, m, 2), torch.rand(2, 3, m, 1),
-              torch.rand(2, 3, m, 1), torch.rand(2, 3, m, 4), torch.rand(2, 3, 4))
+    state = ParticleState(torch.rand(2, 3, m, 2), torch.rand(2, 3, m, 2), torch.rand(2, 3, m, 1),
+                          torch.rand(2, 3, m, 1), torch.rand(2, 3, m, 4), torch.rand(2, 3, 4))
     mc = ModulationCache()
     with torch.no_grad():
-        ctx(*states, actions=torch.randn(2, 3, 3), mod_cache=mc)
+        ctx(state, actions=torch.randn(2, 3, 3), mod_cache=mc)
     assert not mc.entries

@@ -53,6 +53,7 @@ from lpwm.nn.goal_attention import GoalAttentionStack, particle_state
 from lpwm.nn.layers import RMSNorm
 from lpwm.nn.tokens import ParticleTokenProjection, TokenPool, patch_origins, split_text
 from lpwm.nn.transformer import KVCache, ModulationCache, SpatioTemporalTransformer
+from lpwm.types import ParticleState
 
 
 @dataclass
@@ -108,7 +109,8 @@ class LatentActionModule(nn.Module):
         n_views: V.
         std: init std of the learned embeddings.
 
-    Subclasses define ``tokens(*latents) -> [B*V, F, n_tokens, D]``.
+    Subclasses define ``tokens(latents) -> [B*V, F, n_tokens, D]`` for their latents (a
+    `lpwm.types.ParticleState`, or the DVAE's patch latents).
     """
 
     def __init__(self, world: WorldConfig, n_tokens: int, n_views: int, std: float):
@@ -154,15 +156,15 @@ class LatentActionModule(nn.Module):
             h = self.prior_goal_attn(h, goal_proj, state)
         return self.prior_head(h)
 
-    def tokens(self, *latents: torch.Tensor) -> torch.Tensor:
+    def tokens(self, latents) -> torch.Tensor:
         raise NotImplementedError
 
-    def project_goal(self, *latents: torch.Tensor) -> torch.Tensor:
-        """Goal conditioning from the goal frame's latents ([B*V, 1, ...], encoded with means):
-        [B*V, 1, n_tokens, D], reused at every step of a rollout."""
+    def project_goal(self, latents) -> torch.Tensor:
+        """Goal conditioning from the goal frame's latents (time axis of length 1, encoded with
+        means; [B*V, 1, ...] fields): [B*V, 1, n_tokens, D], reused at every step of a rollout."""
         if self.goal_proj is None:
             raise ValueError("built without goal conditioning (model.world.goal_condition=false)")
-        return self.goal_proj(self.tokens(*latents))
+        return self.goal_proj(self.tokens(latents))
 
     def condition(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None,
                   lang=None, goal_proj: Optional[torch.Tensor] = None,
@@ -282,36 +284,25 @@ class ContextModule(LatentActionModule):
         self.particle_embeddings = nn.Parameter(std * torch.randn(1, 1, 1, d))
         self.bg_embeddings = nn.Parameter(std * torch.randn(1, 1, 1, d))
 
-    def tokens(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-               depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
-        """Per-view tokens with their type embeddings: [B, F, M+1, D] (background last).
-
-        pos, scale: [B, F, M, 2]; transp, depth: [B, F, M, 1]; feat: [B, F, M, d_obj];
-        bg: [B, F, d_bg].
-        """
-        fg = self.basic_particle_proj(pos, scale, feat, transp=transp, depth=depth,
-                                      origin=self.particles_anchor)
-        bgt = self.basic_particle_proj.project_bg(bg).unsqueeze(-2)
+    def tokens(self, state: ParticleState) -> torch.Tensor:
+        """Per-view tokens with their type embeddings: [B, F, M+1, D] (background last) for a
+        state of [B, F, M, ·] particles (bg [B, F, d_bg]). `project_goal` takes the same state
+        of the goal frame ([B, 1, ...]) and returns its goal conditioning [B, 1, M+1, D]."""
+        fg = self.basic_particle_proj(state.pos, state.scale, state.feat, transp=state.transp,
+                                      depth=state.depth, origin=self.particles_anchor)
+        bgt = self.basic_particle_proj.project_bg(state.bg).unsqueeze(-2)
         return torch.cat([fg + self.particle_embeddings, bgt + self.bg_embeddings], dim=-2)
 
-    def project_goal(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-                     depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
-        """Goal conditioning from the goal frame's particles ([B, 1, M, ·], bg [B, 1, d_bg],
-        encoded with means): [B, 1, M+1, D], reused at every step of a rollout."""
-        return super().project_goal(pos, scale, transp, depth, feat, bg)
-
-    def forward(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-                depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor,
-                actions: Optional[torch.Tensor] = None, lang=None,
-                goal_proj: Optional[torch.Tensor] = None,
-                cache: Optional[KVCache] = None,
+    def forward(self, state: ParticleState, actions: Optional[torch.Tensor] = None, lang=None,
+                goal_proj: Optional[torch.Tensor] = None, cache: Optional[KVCache] = None,
                 lang_mask: Optional[torch.Tensor] = None, last_only: bool = False,
                 mod_cache: Optional[ModulationCache] = None) -> ContextOut:
         """Latent actions for F <= T+1 frames (one causal pass).
 
-        Particles as in `tokens` ([B*V, F, ...], views inner). actions: [B*V, F, action_dim]
-        (a_t acts on t -> t+1). lang: [B, K, language_dim] token embeddings or a
-        `lpwm.nn.tokens.TextTokens` (embeddings + padding mask), the same at every frame (only
+        state: the particles as in `tokens` ([B*V, F, ...], views inner). actions:
+        [B*V, F, action_dim] (a_t acts on t -> t+1). lang: [B, K, language_dim] token
+        embeddings or a `lpwm.nn.tokens.TextTokens` (embeddings + padding mask), the same at
+        every frame (only
         the first ``language_max_len`` tokens are used); lang_mask: bool [B, K], True = a real
         token (overrides the TextTokens mask). goal_proj: [B*V, 1, M+1, D] from
         `project_goal`. cache: an empty `KVCache` to fill for `step`. last_only: only the last
@@ -319,23 +310,20 @@ class ContextModule(LatentActionModule):
         `features`.
         Returns `ContextOut` with [B*V, F, M+1, d_c] fields ([B*V, F, 1, d_c] with ctx_pool).
         """
-        return self.run(self.tokens(pos, scale, transp, depth, feat, bg), actions, lang,
-                        goal_proj, cache, lang_mask, self.head_state(pos, transp), last_only,
-                        mod_cache)
+        return self.run(self.tokens(state), actions, lang, goal_proj, cache, lang_mask,
+                        self.head_state(state), last_only, mod_cache)
 
-    def step(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-             depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, cache: KVCache,
-             actions: Optional[torch.Tensor] = None, lang=None,
-             goal_proj: Optional[torch.Tensor] = None,
+    def step(self, state: ParticleState, cache: KVCache, actions: Optional[torch.Tensor] = None,
+             lang=None, goal_proj: Optional[torch.Tensor] = None,
              lang_mask: Optional[torch.Tensor] = None,
              mod_cache: Optional[ModulationCache] = None) -> ContextOut:
-        """`forward` for one new frame ([B*V, 1, ...]) after the frames held in `cache`
+        """`forward` for one new frame (state [B*V, 1, ...]) after the frames held in `cache`
         (a `KVCache()` to start); equals the last frame of `forward` over all frames.
         The frame index is cache.length, so rebuild the cache when a window slides."""
-        return self.run_step(self.tokens(pos, scale, transp, depth, feat, bg), cache, actions,
-                             lang, goal_proj, lang_mask, self.head_state(pos, transp), mod_cache)
+        return self.run_step(self.tokens(state), cache, actions, lang, goal_proj, lang_mask,
+                             self.head_state(state), mod_cache)
 
-    def head_state(self, pos: torch.Tensor, transp: torch.Tensor) -> Optional[torch.Tensor]:
-        """The particle state [B*V, F, M+1, 3] that the goal-attention head reads (None without
-        one)."""
-        return None if self.prior_goal_attn is None else particle_state(pos, transp)
+    def head_state(self, state: ParticleState) -> Optional[torch.Tensor]:
+        """The particle state [B*V, F, M+1, 3] that the goal-attention head reads, from the
+        positions and transparencies of `state` (None without that head)."""
+        return None if self.prior_goal_attn is None else particle_state(state.pos, state.transp)

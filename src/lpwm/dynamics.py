@@ -35,6 +35,7 @@ from lpwm.nn.layers import mlp2
 from lpwm.nn.tokens import ParticleTokenProjection, patch_origins
 from lpwm.nn.transformer import KVCache, Modulations, SpatioTemporalTransformer
 from lpwm.particles.model import beta_from_logit
+from lpwm.types import ParticleState
 
 
 @dataclass
@@ -58,6 +59,13 @@ class DynamicsOut:
     def last(self) -> "DynamicsOut":
         """The prediction from the last input frame only (time axis kept, length 1)."""
         return DynamicsOut(*(getattr(self, f)[:, -1:] for f in self.__dataclass_fields__))
+
+    def mean(self) -> ParticleState:
+        """The predicted frames as a state [B, T, M, ·]: the Gaussian means, and the Beta mean
+        a / (a + b) as the transparency (what rollouts generate; docs/reference.md §5)."""
+        return ParticleState(pos=self.pos_mu, scale=self.scale_mu,
+                             transp=(self.transp_a / (self.transp_a + self.transp_b))[..., None],
+                             depth=self.depth_mu, feat=self.feat_mu, bg=self.bg_mu)
 
 
 class DynamicsHeads(nn.Module):
@@ -184,20 +192,18 @@ class DynamicsModule(LatentDynamicsBase):
         self.heads = DynamicsHeads(d, d, particles.feat_dim, particles.bg_feat_dim,
                                    particles.anchor_s)
 
-    def particle_tokens(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-                        depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
+    def particle_tokens(self, state: ParticleState) -> torch.Tensor:
         """Per-view tokens [B*V, T, M+1, D] (background last); shapes as in `forward`."""
-        fg = self.tokens(pos, scale, feat, transp=transp, depth=depth,
-                         origin=self.particles_anchor) + self.particle_embedding
-        bgt = self.tokens.project_bg(bg) + self.bg_embedding
+        fg = self.tokens(state.pos, state.scale, state.feat, transp=state.transp,
+                         depth=state.depth, origin=self.particles_anchor) + self.particle_embedding
+        bgt = self.tokens.project_bg(state.bg) + self.bg_embedding
         return torch.cat([fg, bgt.unsqueeze(-2)], dim=-2)
 
-    def inputs(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-               depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, z_context: torch.Tensor
+    def inputs(self, state: ParticleState, z_context: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Tokens and AdaLN condition, both [B, T, V*(M+1), D] (views merged; the temporal
         embedding is added by the transformer). Shapes as in `forward`."""
-        return self.condition(self.particle_tokens(pos, scale, transp, depth, feat, bg), z_context)
+        return self.condition(self.particle_tokens(state), z_context)
 
     def decode(self, h: torch.Tensor, pos: Optional[torch.Tensor] = None) -> DynamicsOut:
         """Heads on transformer outputs h [B*V, T, M+1, D] (views split). ``pos`` (the input
@@ -216,29 +222,24 @@ class DynamicsModule(LatentDynamicsBase):
         return DynamicsOut(pos_mu, pos_logvar, scale_mu + self.scale_anchor, scale_logvar,
                            depth_mu, depth_logvar, a, b, feat_mu, feat_logvar, bg_mu, bg_logvar)
 
-    def forward(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-                depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor,
-                z_context: torch.Tensor, cache: Optional[KVCache] = None,
-                last_only: bool = False) -> DynamicsOut:
+    def forward(self, state: ParticleState, z_context: torch.Tensor,
+                cache: Optional[KVCache] = None, last_only: bool = False) -> DynamicsOut:
         """Teacher-forced prior: frames 0..T-1 in, predictions for frames 1..T out.
 
-        pos, scale: [B*V, T, M, 2]; transp, depth: [B*V, T, M, 1]; feat: [B*V, T, M, d_obj];
-        bg: [B*V, T, d_bg]; z_context: [B*V, T, M+1, d_c] (or [B*V, T, 1, d_c], a global latent
-        action), index j = the latent action j -> j+1. T <= horizon. cache: an empty `KVCache`
+        state: [B*V, T, M, ·] particles, bg [B*V, T, d_bg] (`lpwm.types.ParticleState`);
+        z_context: [B*V, T, M+1, d_c] (or [B*V, T, 1, d_c], a global latent action), index
+        j = the latent action j -> j+1. T <= horizon. cache: an empty `KVCache`
         to fill for `step`. Returns `DynamicsOut` whose index j is the prior of frame j+1;
         with last_only only the prior after the last frame (time axis of length 1, equal to
         ``forward(...).last()``; rollouts past the window).
         """
-        x = self.particle_tokens(pos, scale, transp, depth, feat, bg)
-        h = self.backbone(x, z_context, cache, last_only)
-        return self.decode(h, pos[:, -1:] if last_only else pos)
+        h = self.backbone(self.particle_tokens(state), z_context, cache, last_only)
+        return self.decode(h, state.pos[:, -1:] if last_only else state.pos)
 
-    def step(self, pos: torch.Tensor, scale: torch.Tensor, transp: torch.Tensor,
-             depth: torch.Tensor, feat: torch.Tensor, bg: torch.Tensor, z_context: torch.Tensor,
-             cache: KVCache) -> DynamicsOut:
-        """`forward` for one new frame ([B*V, 1, ...]) after the frames held in `cache`
+    def step(self, state: ParticleState, z_context: torch.Tensor, cache: KVCache) -> DynamicsOut:
+        """`forward` for one new frame (state [B*V, 1, ...]) after the frames held in `cache`
         (a `KVCache()` to start): the prior of the following frame, equal to the last index of
         `forward` over all frames. When the window slides, rebuild the cache with
         `forward(..., cache=KVCache())` on the new window (the temporal embedding is absolute)."""
-        x = self.particle_tokens(pos, scale, transp, depth, feat, bg)
-        return self.decode(self.backbone_step(x, z_context, cache), pos)
+        return self.decode(self.backbone_step(self.particle_tokens(state), z_context, cache),
+                           state.pos)

@@ -33,13 +33,10 @@ from typing import Optional
 import torch
 
 from lpwm.nn.tokens import TextTokens, split_text
-
 from lpwm.nn.transformer import KVCache, ModulationCache, Modulations
+from lpwm.types import ParticleState
 from lpwm.utils import sample_gauss
 
-# state order of ContextModule / DynamicsModule, and of the decoder
-_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")
-_DEC_KEYS = ("z_pos", "z_scale", "z_feat", "z_transp", "z_depth", "z_bg")
 # the most frames (batch x window length) one batched ground-truth context call may hold
 _GT_FRAMES_PER_CALL = 512
 
@@ -47,17 +44,14 @@ _GT_FRAMES_PER_CALL = 512
 @dataclass
 class Rollout:
     """A generated clip: `frames` [B, c+h, C, H, W] in [0, 1] (the c conditioning frames
-    reconstructed, then h generated), particle states [B, c+h, M, ·], bg [B, c+h, d_bg], latent actions
-    `z_context` [B, c+h-1, M+1, d_c] (index j: transition j -> j+1) and the particles rendered
-    in generated frames `render_idx_generated` [B, h, L]."""
+    reconstructed, then h generated); the particle `state` [B, c+h, M, ·] (bg [B, c+h, d_bg]:
+    the encoder's means on the conditioning frames, the dynamics' means after them); latent
+    actions `z_context` [B, c+h-1, M+1, d_c] (index j: transition j -> j+1); the particles
+    rendered in the conditioning frames `cond_render_idx` [B, c, L] and in the generated ones
+    `render_idx_generated` [B, h, L]; the goal conditioning used, `goal_proj`."""
 
     frames: torch.Tensor
-    z_pos: torch.Tensor
-    z_scale: torch.Tensor
-    z_transp: torch.Tensor
-    z_depth: torch.Tensor
-    z_feat: torch.Tensor
-    z_bg: torch.Tensor
+    state: ParticleState
     z_context: torch.Tensor
     render_idx_generated: torch.Tensor
     cond_render_idx: torch.Tensor
@@ -103,42 +97,38 @@ def rollout(model: torch.nn.Module, clip, cond, horizon, mode, deterministic, ac
     need, n_total, actions = rollout_lengths(model.cfg.world.horizon, clip, cond, horizon, mode,
                                              actions)
     goal_proj = model.goal_projection(goal) if goal is not None else None
-    gt = model.encode(clip[:, :need], deterministic=True)
+    enc = model.encode(clip[:, :need], deterministic=True)
     run = _generate_cached if use_cache else _generate_plain
-    hist, z_ctx = run(model, gt, cond, n_total, mode, deterministic, actions, lang, goal_proj)
-    cond_rend = model.decode_selected(*(hist[k][:, :cond] for k in _DEC_KEYS), gt.render_idx[:, :cond])
+    hist, z_ctx = run(model, enc.state, cond, n_total, mode, deterministic, actions, lang,
+                      goal_proj)
+    cond_rend = model.decode_selected(hist[:, :cond], enc.render_idx[:, :cond])
     frames = [model.to_rgb(cond_rend.rec)]
-    idx = model.generated_render_idx(hist["z_transp"][:, cond:], model.cfg.particles.n_render)
+    idx = model.generated_render_idx(hist.transp[:, cond:], model.cfg.particles.n_render)
     if horizon > 0:
-        gen = model.decode_selected(*(hist[k][:, cond:] for k in _DEC_KEYS), idx)
+        gen = model.decode_selected(hist[:, cond:], idx)
         frames.append(model.to_rgb(gen.rec))
-    return Rollout(frames=torch.cat(frames, 1), z_context=z_ctx, render_idx_generated=idx,
-                   cond_render_idx=gt.render_idx[:, :cond], goal_proj=goal_proj, **hist)
+    return Rollout(frames=torch.cat(frames, 1), state=hist, z_context=z_ctx,
+                   render_idx_generated=idx, cond_render_idx=enc.render_idx[:, :cond],
+                   goal_proj=goal_proj)
 
 
-def _new_frame(d) -> dict[str, torch.Tensor]:
-    """The generated particles of a one-frame `DynamicsOut`: the means, z_t = Beta mean."""
-    return dict(z_pos=d.pos_mu, z_scale=d.scale_mu, z_depth=d.depth_mu, z_feat=d.feat_mu,
-                z_bg=d.bg_mu, z_transp=(d.transp_a / (d.transp_a + d.transp_b))[..., None])
-
-
-def _generate_plain(model, gt, cond, n_total, mode, deterministic, actions, lang, goal_proj):
+def _generate_plain(model, gt: ParticleState, cond, n_total, mode, deterministic, actions, lang,
+                    goal_proj):
     """The reference's loop: every step reruns the context and dynamics over its whole window.
-    Returns (states {key: [B, n_total, ...]}, z_context [B, n_total-1, M+1, d_c])."""
+    gt: the encoded clip [B, need, ...]. Returns (the state [B, n_total, ...], z_context
+    [B, n_total-1, M+1, d_c])."""
     T = model.cfg.world.horizon
-    hist = {k: getattr(gt, k)[:, :cond] for k in _KEYS}
+    hist = gt[:, :cond]
 
     def ctx_on(states, lo, hi):
-        return model.context(*(states[k][:, lo:hi] for k in _KEYS),
-                             actions=None if actions is None else actions[:, lo:hi], lang=lang,
-                             goal_proj=goal_proj)
+        acts = None if actions is None else actions[:, lo:hi]
+        return model.context(states[:, lo:hi], actions=acts, lang=lang, goal_proj=goal_proj)
 
     c0 = ctx_on(hist, 0, cond)
     z_ctx = [sample_gauss(c0.post_mu, c0.post_logvar, deterministic)[:, 1:cond]]  # transitions 0..cond-2
     if mode == "latent_action":
-        gts = {k: getattr(gt, k) for k in _KEYS}
         for n in range(cond - 1, n_total - 1):
-            c = ctx_on(gts, max(0, n + 1 - T), n + 2)
+            c = ctx_on(gt, max(0, n + 1 - T), n + 2)
             z_ctx.append(sample_gauss(c.post_mu[:, -1:], c.post_logvar[:, -1:], deterministic))
     z_ctx = torch.cat(z_ctx, 1)
     for n in range(cond - 1, n_total - 1):
@@ -147,31 +137,24 @@ def _generate_plain(model, gt, cond, n_total, mode, deterministic, actions, lang
             c = ctx_on(hist, lo, n + 1)
             z_new = sample_gauss(c.prior_mu[:, -1:], c.prior_logvar[:, -1:], deterministic)
             z_ctx = torch.cat([z_ctx, z_new], 1)
-        d = model.dynamics(*(hist[k][:, lo:n + 1] for k in _KEYS), z_ctx[:, lo:n + 1]).last()
-        new = _new_frame(d)
-        hist = {k: torch.cat([hist[k], new[k]], 1) for k in _KEYS}
+        d = model.dynamics(hist[:, lo:n + 1], z_ctx[:, lo:n + 1]).last()
+        hist = ParticleState.cat([hist, d.mean()])
     return hist, z_ctx
 
 
-def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lang, goal_proj):
+def _generate_cached(model, gt: ParticleState, cond, n_total, mode, deterministic, actions, lang,
+                     goal_proj):
     """`_generate_plain` with KV-cached steps while the windows grow, and the ground-truth
-    context batched (module docstring). Same returns. The loop only slices and writes into
-    preallocated tensors: nothing in it waits for the device."""
+    context batched (module docstring). Same arguments and returns. The loop only slices and
+    writes into preallocated tensors: nothing in it waits for the device."""
     T = model.cfg.world.horizon
     ctx, dyn = model.context, model.dynamics
-    hist = {}
-    for k in _KEYS:
-        g = getattr(gt, k)
-        hist[k] = g.new_empty(g.shape[0], n_total, *g.shape[2:])
-        hist[k][:, :cond] = g[:, :cond]
+    hist = gt.map(lambda g: g.new_empty(g.shape[0], n_total, *g.shape[2:]))
+    hist[:, :cond] = gt[:, :cond]
 
     def acts(lo, hi):
         return None if actions is None else actions[:, lo:hi]
 
-    def frames(states, lo, hi):
-        return [states[k][:, lo:hi] for k in _KEYS]
-
-    gts = {k: getattr(gt, k) for k in _KEYS}
     ctx_cache, ctx_lo = KVCache(), 0  # in policy mode: frames [ctx_lo, ctx_lo + length) of hist
     # the context's condition (embeddings, goal, language) is the same in every call of this
     # rollout (with actions the module does not use it), so its AdaLN modulations are reused
@@ -179,10 +162,10 @@ def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lan
     if mode == "latent_action":
         # one causal pass over the ground-truth prefix gives every window that starts at 0
         n_pre = min(T + 1, n_total)
-        c0 = ctx(*frames(gts, 0, n_pre), actions=acts(0, n_pre), lang=lang, goal_proj=goal_proj,
+        c0 = ctx(gt[:, :n_pre], actions=acts(0, n_pre), lang=lang, goal_proj=goal_proj,
                  mod_cache=mods)
     else:
-        c0 = ctx(*frames(hist, 0, cond), actions=acts(0, cond), lang=lang, goal_proj=goal_proj,
+        c0 = ctx(hist[:, :cond], actions=acts(0, cond), lang=lang, goal_proj=goal_proj,
                  cache=ctx_cache if cond < T else None, mod_cache=mods)
     mu, lv = c0.post_mu, c0.post_logvar
     z_ctx = mu.new_empty(mu.shape[0], n_total - 1, *mu.shape[2:])
@@ -190,7 +173,7 @@ def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lan
     steps = range(cond - 1, n_total - 1)
     if mode == "latent_action":
         slid = [n for n in steps if n + 1 > T]  # windows [n+1-T, n+2), all T+1 frames long
-        s_mu, s_lv = _gt_windows(model, gts, [n + 1 - T for n in slid], actions, lang, goal_proj,
+        s_mu, s_lv = _gt_windows(model, gt, [n + 1 - T for n in slid], actions, lang, goal_proj,
                                  mods)
         for n in steps:  # in order, so the draws match the plain loop's
             if n + 1 > T:
@@ -208,25 +191,24 @@ def _generate_cached(model, gt, cond, n_total, mode, deterministic, actions, lan
             if n == cond - 1 and lo == 0:  # the conditioning pass is this window
                 c = c0
             elif lo == ctx_lo and ctx_cache.length == n - lo:
-                c = ctx.step(*frames(hist, n, n + 1), cache=ctx_cache, actions=acts(n, n + 1),
+                c = ctx.step(hist[:, n:n + 1], cache=ctx_cache, actions=acts(n, n + 1),
                              lang=lang, goal_proj=goal_proj, mod_cache=mods)
             else:  # only the newest frame's latent action is read
                 ctx_cache, ctx_lo = KVCache(), lo
-                c = ctx(*frames(hist, lo, n + 1), actions=acts(lo, n + 1), lang=lang,
+                c = ctx(hist[:, lo:n + 1], actions=acts(lo, n + 1), lang=lang,
                         goal_proj=goal_proj, cache=ctx_cache if keep else None, last_only=True,
                         mod_cache=mods)
             z_ctx[:, n:n + 1] = sample_gauss(c.prior_mu[:, -1:], c.prior_logvar[:, -1:], deterministic)
         for j in range(lo, n + 1):  # the conditioning frames, then each new one
             if j not in dyn_in.tokens:
-                dyn_in.add(j, frames(hist, j, j + 1), z_ctx[:, j:j + 1])
+                dyn_in.add(j, hist[:, j:j + 1], z_ctx[:, j:j + 1])
         if lo == dyn_lo and dyn_cache.length == n - lo:
-            d = dyn_in.run(n, n + 1, dyn_cache, hist["z_pos"][:, n:n + 1])
+            d = dyn_in.run(n, n + 1, dyn_cache, hist.pos[:, n:n + 1])
         else:  # only the prior after the newest frame is read
             dyn_cache, dyn_lo = KVCache(), lo
-            d = dyn_in.run(lo, n + 1, dyn_cache if keep else None, hist["z_pos"][:, n:n + 1],
+            d = dyn_in.run(lo, n + 1, dyn_cache if keep else None, hist.pos[:, n:n + 1],
                            last_only=True)
-        for k, t in _new_frame(d).items():
-            hist[k][:, n + 1] = t[:, 0]
+        hist[:, n + 1] = d.mean()[:, 0]
     return hist, z_ctx
 
 
@@ -244,9 +226,9 @@ class _DynamicsFrames:
         self.latents: dict[int, torch.Tensor] = {}
         self.mods: dict[int, object] = {}
 
-    def add(self, n: int, states: list[torch.Tensor], z_ctx: torch.Tensor) -> None:
-        """Frame n: its states [B*V, 1, ...] (order `_KEYS`) and latent action [B*V, 1, ·, d_c]."""
-        tok = self.dyn.particle_tokens(*states)
+    def add(self, n: int, state: ParticleState, z_ctx: torch.Tensor) -> None:
+        """Frame n: its state [B*V, 1, ...] and latent action [B*V, 1, ·, d_c]."""
+        tok = self.dyn.particle_tokens(state)
         self.tokens[n], self.latents[n] = tok, z_ctx
         self.mods[n] = self.dyn.transformer.frame_modulations(self.dyn.condition(tok, z_ctx)[1])
         for old in [k for k in self.tokens if k <= n - self.window]:
@@ -268,19 +250,19 @@ class _DynamicsFrames:
         return dyn.decode(h if last_only or hi - lo == 1 else h[:, -1:], pos)
 
 
-def _gt_windows(model, gts, starts, actions, lang, goal_proj,
+def _gt_windows(model, gt: ParticleState, starts, actions, lang, goal_proj,
                 mods: Optional[ModulationCache] = None):
     """Inverse-head latent actions of the last frame of the ground-truth windows
     [lo, lo + T + 1) for lo in `starts`, batched (views stay inner in the batch; only the last
     frame is computed past the backbone's last keys and values).
 
-    gts: states {key: [B*V, F, ...]}; mods: the rollout's `ModulationCache`. Returns (mu,
+    gt: the encoded clip [B*V, F, ...]; mods: the rollout's `ModulationCache`. Returns (mu,
     logvar), each [B*V, len(starts), M+1, d_c] (empty along dim 1 when there are no windows).
     """
     T = model.cfg.world.horizon
     v = model.cfg.particles.n_views
     length = T + 1
-    bv = gts["z_pos"].shape[0]
+    bv = gt.pos.shape[0]
     per_call = max(1, _GT_FRAMES_PER_CALL // (bv * length))
     mus, lvs = [], []
     for i in range(0, len(starts), per_call):
@@ -300,9 +282,8 @@ def _gt_windows(model, gts, starts, actions, lang, goal_proj,
         lg = None if emb is None else emb[:bv // v].repeat_interleave(w, 0)
         if lg is not None and msk is not None:
             lg = TextTokens(lg, msk[:bv // v].repeat_interleave(w, 0))
-        c = model.context(*(windows(gts[k]) for k in _KEYS),
-                          actions=None if actions is None else windows(actions), lang=lg,
-                          goal_proj=gp, last_only=True, mod_cache=mods)
+        c = model.context(gt.map(windows), actions=None if actions is None else windows(actions),
+                          lang=lg, goal_proj=gp, last_only=True, mod_cache=mods)
 
         def last(t):  # [B*w*V, length, M+1, d] -> [B*V, w, M+1, d]
             t = t[:, -1].reshape(bv // v, w, v, *t.shape[2:]).transpose(1, 2)
@@ -311,6 +292,6 @@ def _gt_windows(model, gts, starts, actions, lang, goal_proj,
         lvs.append(last(c.post_logvar))
     if not mus:
         shape = (bv, 0, model.cfg.particles.n_particles + 1, model.cfg.world.context_dim)
-        empty = gts["z_pos"].new_empty(shape)
+        empty = gt.pos.new_empty(shape)
         return empty, empty
     return torch.cat(mus, 1), torch.cat(lvs, 1)

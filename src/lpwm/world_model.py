@@ -29,6 +29,7 @@ from lpwm.particles.decoder import ParticleDecoder, Rendering, to_model_pixels, 
 from lpwm.particles.init import reference_conv_init
 from lpwm.particles.model import ParticleEncoder, ParticleEncoding, gather_particles
 from lpwm.rollout import rollout as generate_rollout
+from lpwm.types import ParticleState
 from lpwm.utils import sample_gauss
 
 
@@ -95,19 +96,19 @@ class WorldModel(nn.Module):
         """Decoded pixels (model range) -> [0, 1] (clamped from [-1, 1] with ``normalize_rgb``)."""
         return to_rgb(pixels, self.cfg.particles.normalize_rgb)
 
-    def decode(self, pos, scale, feat, transp, depth, bg) -> Rendering:
-        """Render [B, F, L, ·] particles and bg [B, F, d_bg] -> Rendering with [B, F, ...] in the
-        model's pixel range (`to_rgb` maps it to [0, 1])."""
-        b = pos.shape[0]
-        r = self.decoder(pos.flatten(0, 1), scale.flatten(0, 1), feat.flatten(0, 1),
-                         transp.flatten(0, 1), depth.flatten(0, 1), bg.flatten(0, 1))
+    def decode(self, state: ParticleState) -> Rendering:
+        """Render a state of [B, F, L, ·] particles (bg [B, F, d_bg]) -> Rendering with
+        [B, F, ...] fields in the model's pixel range (`to_rgb` maps it to [0, 1])."""
+        b = state.pos.shape[0]
+        r = self.decoder(state.map(lambda t: t.flatten(0, 1)))
         return Rendering(**{f.name: _unfold(getattr(r, f.name), b) for f in fields(r)})
 
-    def decode_selected(self, pos, scale, feat, transp, depth, bg, idx) -> Rendering:
-        """Render the particles `idx` [B, F, L] of [B, F, M, ·] states."""
+    def decode_selected(self, state: ParticleState, idx: torch.Tensor) -> Rendering:
+        """Render the particles `idx` [B, F, L] of a state of [B, F, M, ·] particles."""
         def g(t):
             return gather_particles(t.flatten(0, 1), idx.flatten(0, 1)).reshape(*idx.shape, t.shape[-1])
-        return self.decode(g(pos), g(scale), g(feat), g(transp), g(depth), bg)
+        return self.decode(replace(state, **{f: g(getattr(state, f))
+                                             for f in state.PARTICLE_FIELDS}))
 
     @staticmethod
     def generated_render_idx(transp: torch.Tensor, n_render: int) -> torch.Tensor:
@@ -117,8 +118,7 @@ class WorldModel(nn.Module):
     # ------------------------------------------------------------------ training forward
     def goal_projection(self, goal: torch.Tensor) -> torch.Tensor:
         """goal [B, C, H, W] -> goal conditioning [B, 1, M+1, D] (encoded with means)."""
-        g = self.encode(goal[:, None], deterministic=True)
-        return self.context.project_goal(g.z_pos, g.z_scale, g.z_transp, g.z_depth, g.z_feat, g.z_bg)
+        return self.context.project_goal(self.encode(goal[:, None], deterministic=True).state)
 
     def forward(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None,
                 lang: Optional[torch.Tensor] = None, goal: Optional[torch.Tensor] = None,
@@ -126,18 +126,15 @@ class WorldModel(nn.Module):
         """x [B, F, C, H, W] (views folded into B, view inner); actions [B, F, A];
         lang [B, K, E]; goal [B, C, H, W]."""
         post = self.encode(x, deterministic)
-        rend = self.decode_selected(post.z_pos, post.z_scale, post.z_feat, post.z_transp,
-                                    post.z_depth, post.z_bg, post.render_idx)
+        state = post.state
+        rend = self.decode_selected(state, post.render_idx)
         if not self.dynamic:
             ch = chamfer(post.anchor.flatten(0, 1), post.kp.flatten(0, 1)).reshape(x.shape[:2])
             return WorldOutput(post=post, rec=rend.rec, render=rend, chamfer_kp=ch)
         goal_proj = self.goal_projection(goal) if goal is not None else None
-        ctx = self.context(post.z_pos, post.z_scale, post.z_transp, post.z_depth, post.z_feat,
-                           post.z_bg, actions=actions, lang=lang, goal_proj=goal_proj)
+        ctx = self.context(state, actions=actions, lang=lang, goal_proj=goal_proj)
         z_ctx = sample_gauss(ctx.post_mu, ctx.post_logvar, deterministic)
-        t = x.shape[1] - 1
-        dyn = self.dynamics(post.z_pos[:, :t], post.z_scale[:, :t], post.z_transp[:, :t],
-                            post.z_depth[:, :t], post.z_feat[:, :t], post.z_bg[:, :t], z_ctx[:, 1:])
+        dyn = self.dynamics(state[:, :-1], z_ctx[:, 1:])
         return WorldOutput(post=post, rec=rend.rec, render=rend, ctx=ctx, dyn=dyn, z_context=z_ctx,
                            goal_proj=goal_proj)
 

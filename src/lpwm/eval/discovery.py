@@ -88,8 +88,7 @@ def particle_maps(model, frames: torch.Tensor, chunk: int = 16):
     for i in range(0, frames.shape[0], chunk):
         x = frames[i:i + chunk][None]
         post = model.encode(x, deterministic=True)
-        r = model.decode_selected(post.z_pos, post.z_scale, post.z_feat, post.z_transp,
-                                  post.z_depth, post.z_bg, post.render_idx)
+        r = model.decode_selected(post.state, post.render_idx)
         idx = post.render_idx[0]  # [F, L]
         p = torch.gather(post.z_pos[0], 1, idx[..., None].expand(-1, -1, 2))
         t = torch.gather(post.z_transp[0], 1, idx[..., None])[..., 0]

@@ -60,8 +60,8 @@ class Video:
 def _rendered(roll, b: int = 0):
     """(pos [N, L, 2], idx [N, L], transp [N, L]) of the particles a rollout rendered."""
     idx = torch.cat([roll.cond_render_idx[b], roll.render_idx_generated[b]], 0)
-    return (gather_particles(roll.z_pos[b], idx).cpu(), idx.cpu(),
-            gather_particles(roll.z_transp[b], idx)[..., 0].cpu())
+    return (gather_particles(roll.state.pos[b], idx).cpu(), idx.cpu(),
+            gather_particles(roll.state.transp[b], idx)[..., 0].cpu())
 
 
 @torch.no_grad()

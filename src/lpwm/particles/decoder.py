@@ -26,6 +26,7 @@ from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNDecoder
 from lpwm.nn.layers import mlp2
 from lpwm.particles.spatial import run_cnn
+from lpwm.types import ParticleState
 
 
 class _LatentToMap(nn.Module):
@@ -235,7 +236,8 @@ def render_boxes(glimpses: torch.Tensor, pos: torch.Tensor, scale_logit: torch.T
 class ParticleDecoder(nn.Module):
     """Renders frames from L particles and a background latent.
 
-    forward(pos, scale, feat, transp, depth [N, L, ·], bg [N, d_bg]) -> Rendering.
+    forward(state) -> Rendering, for a `ParticleState` of N frames folded into one axis: fields
+    [N, L, ·], bg [N, d_bg].
 
     render_mode: "box" (`render_boxes`, default) or "canvas" (`place_glimpses` + `composite`);
     both give the same Rendering up to float rounding.
@@ -250,14 +252,14 @@ class ParticleDecoder(nn.Module):
             raise ValueError(f"render_mode={render_mode!r}: expected 'box' or 'canvas'")
         self.render_mode = render_mode
 
-    def forward(self, pos, scale, feat, transp, depth, bg) -> Rendering:
-        n, l = pos.shape[:2]
+    def forward(self, z: ParticleState) -> Rendering:
+        n, l = z.pos.shape[:2]
         s = self.cfg.glimpse_size
-        gl = self.particle_dec(feat.reshape(n * l, -1)).reshape(n, l, -1, s, s)
-        bg_img = self.bg_dec(bg)
+        gl = self.particle_dec(z.feat.reshape(n * l, -1)).reshape(n, l, -1, s, s)
+        bg_img = self.bg_dec(z.bg)
         if self.render_mode == "canvas":
-            canvas = place_glimpses(gl, pos, scale, self.cfg.image_size)
-            rec, masks, bg_mask, fg = composite(canvas, transp, depth, bg_img)
+            canvas = place_glimpses(gl, z.pos, z.scale, self.cfg.image_size)
+            rec, masks, bg_mask, fg = composite(canvas, z.transp, z.depth, bg_img)
         else:
-            rec, masks, bg_mask, fg = render_boxes(gl, pos, scale, transp, depth, bg_img)
+            rec, masks, bg_mask, fg = render_boxes(gl, z.pos, z.scale, z.transp, z.depth, bg_img)
         return Rendering(rec=rec, glimpses=gl, alpha_masks=masks, bg_mask=bg_mask, fg=fg, bg=bg_img)

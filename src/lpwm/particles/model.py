@@ -20,6 +20,7 @@ from lpwm.particles.attention import ParticleAttentionEncoder
 from lpwm.particles.encoder import (AppearanceEncoder, AttributeEncoder, BackgroundEncoder,
                                     KeypointProposals, background_mask)
 from lpwm.particles.spatial import patch_centers
+from lpwm.types import ParticleState
 from lpwm.utils import sample_gauss
 
 
@@ -93,6 +94,13 @@ class ParticleEncoding:
     def map(self, fn) -> "ParticleEncoding":
         return ParticleEncoding(**{f.name: (fn(getattr(self, f.name)) if getattr(self, f.name) is not None
                                             else None) for f in fields(self)})
+
+    @property
+    def state(self) -> ParticleState:
+        """The values used downstream (`z_*`) as a `ParticleState` (fields [N, K, ·] here,
+        [B, F, K, ·] from `WorldModel.encode`)."""
+        return ParticleState(pos=self.z_pos, scale=self.z_scale, transp=self.z_transp,
+                             depth=self.z_depth, feat=self.z_feat, bg=self.z_bg)
 
 
 class ParticleEncoder(nn.Module):

@@ -31,7 +31,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from lpwm.policy.pairs import (STATE_KEYS, check_world_model, encode_states, goal_images_of,
+from lpwm.policy.pairs import (check_world_model, encode_states, goal_images_of,
                                 images_of, inverse_latent_actions, particle_changes, particle_state,
                                 view_major)
 
@@ -99,7 +99,7 @@ def particle_goal_distance(pos, feat, transp, goal_pos, goal_feat, goal_transp,
 @torch.no_grad()
 def rollout_actions(world, roll, cond: int, latent: str, net) -> torch.Tensor:
     """The actions a plan maps from a rollout: [B, k, A] for a `lpwm.rollout.Rollout` (or any
-    object with its particle fields, `goal_proj` and `z_context`) of B*V sequences whose first
+    object with its `state`, `goal_proj` and `z_context`) of B*V sequences whose first
     `cond` frames are real and whose last k transitions are the plan's.
 
     latent "inverse": the inverse head re-run on the imagined particles (the paper); "policy":
@@ -109,18 +109,18 @@ def rollout_actions(world, roll, cond: int, latent: str, net) -> torch.Tensor:
     gets the rollout's particle states at the start of each transition (`particle_state`).
     """
     if latent == "inverse":
-        states = {k: getattr(roll, k) for k in STATE_KEYS}
-        z = inverse_latent_actions(world, states, roll.goal_proj, first=cond - 1)
+        z = inverse_latent_actions(world, roll.state, roll.goal_proj, first=cond - 1)
     elif latent == "policy":
         z = roll.z_context[:, cond - 1:]
     elif latent == "particles":  # the transitions' own particle changes, from the last real frame on
-        z = particle_changes(roll.z_pos[:, cond - 1:], roll.z_transp[:, cond - 1:])
+        z = particle_changes(roll.state.pos[:, cond - 1:], roll.state.transp[:, cond - 1:])
     else:
         raise ValueError(f"latent={latent!r}: expected one of {', '.join(LATENTS)}")
     V = world.cfg.particles.n_views
     state = None
     if net.cfg.state_dim:
-        state = view_major(particle_state(roll.z_pos[:, cond - 1:-1], roll.z_transp[:, cond - 1:-1]), V)
+        past = roll.state[:, cond - 1:-1]
+        state = view_major(particle_state(past.pos, past.transp), V)
     return net(view_major(z, V), state)
 
 
@@ -178,8 +178,7 @@ class LPWMController:
     def reset(self, goal: np.ndarray, seed: Optional[int] = None) -> None:
         """Start an episode towards `goal` uint8 [V, H, W, 3]."""
         self.goal = goal_images_of(self._check_image(goal, "goal")[None], self.device)  # [V, 3, H, W]
-        g = encode_states(self.world, self.goal[:, None])
-        self.goal_states = {k: v[:, 0] for k, v in g.items()}  # [V, M, ·]
+        self.goal_state = encode_states(self.world, self.goal[:, None])  # [V, 1, M, ·]
         self.history.clear()
         self.queue = []
         self.plans = 0
@@ -227,10 +226,10 @@ class LPWMController:
         if self.cfg.score == "pixels":
             err = (roll.frames[:, -1] - self.goal.repeat(N, 1, 1, 1)).pow(2).flatten(1).mean(1)
         else:
-            g = self.goal_states
+            last, g = roll.state[:, -1], self.goal_state[:, 0]  # [N*V, M, ·], [V, M, ·]
             err = particle_goal_distance(
-                roll.z_pos[:, -1], roll.z_feat[:, -1], roll.z_transp[:, -1],
-                g["z_pos"].repeat(N, 1, 1), g["z_feat"].repeat(N, 1, 1), g["z_transp"].repeat(N, 1, 1),
+                last.pos, last.feat, last.transp,
+                g.pos.repeat(N, 1, 1), g.feat.repeat(N, 1, 1), g.transp.repeat(N, 1, 1),
                 self.cfg.feat_weight)
         return err.view(N, V).sum(1).cpu().numpy()
 

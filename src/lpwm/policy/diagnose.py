@@ -152,7 +152,7 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
                 add("GCBC", gcbc(obs, g.expand_as(obs)).view(W, k, -1))
             states = encode_states(world, clips(k))
             gp = world.goal_projection(goals(W)) if goal is not None else None
-            real_roll = SimpleNamespace(goal_proj=gp, z_context=None, **states)
+            real_roll = SimpleNamespace(goal_proj=gp, z_context=None, state=states)
             teacher = world.rollout(clips(k), cond=history, horizon=k, mode="latent_action",
                                     deterministic=True, goal=goals(W))
             policy_mean = world.rollout(clips(0), cond=history, horizon=k, mode="policy",

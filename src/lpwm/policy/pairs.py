@@ -3,7 +3,7 @@ inverse-dynamics actions of their transitions, and the (latent action, action) p
 network (`lpwm.policy.mapping`) and its diagnostics learn from (paper Appendix "Policy Learning
 with Latent Particle World Models"; docs/reference.md §10).
 
-    states = encode_states(world, images_of(frames, "cpu"))      # {key: [B*V, F, ...]}
+    states = encode_states(world, images_of(frames, "cpu"))      # ParticleState [B*V, F, ...]
     z = inverse_latent_actions(world, states, goal_proj)         # [B*V, F-1, M+1, d_c]
     pairs = latent_action_pairs(world, "data/pusher", "train")   # LatentActionPairs: .z, .actions
 """
@@ -18,8 +18,7 @@ import torch
 
 from lpwm.nn.goal_attention import STATE_DIM, particle_state  # noqa: F401 (re-exported)
 from lpwm.progress import progress_bar
-
-STATE_KEYS = ("z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg")  # ContextModule order
+from lpwm.types import ParticleState
 
 
 @dataclass
@@ -113,11 +112,12 @@ def goal_images_of(goal: np.ndarray | torch.Tensor, device) -> torch.Tensor:
 
 
 @torch.no_grad()
-def encode_states(model, x: torch.Tensor, chunk: int = 64) -> dict[str, torch.Tensor]:
-    """Posterior means of frames x [B*V, F, 3, H, W] -> {key: [B*V, F, ...]} (STATE_KEYS),
-    encoded `chunk` frames at a time (frames are encoded independently)."""
-    parts = [model.encode(x[:, s:s + chunk], deterministic=True) for s in range(0, x.shape[1], chunk)]
-    return {k: torch.cat([getattr(p, k) for p in parts], 1) for k in STATE_KEYS}
+def encode_states(model, x: torch.Tensor, chunk: int = 64) -> ParticleState:
+    """Posterior means of frames x [B*V, F, 3, H, W] -> a state [B*V, F, ...], encoded `chunk`
+    frames at a time (frames are encoded independently)."""
+    parts = [model.encode(x[:, s:s + chunk], deterministic=True).state
+             for s in range(0, x.shape[1], chunk)]
+    return ParticleState.cat(parts)
 
 
 def policy_episodes(model, data_dir, split: str, why_actions: str):
@@ -144,23 +144,23 @@ def policy_episodes(model, data_dir, split: str, why_actions: str):
 
 
 @torch.no_grad()
-def inverse_latent_actions(model, states: dict[str, torch.Tensor],
+def inverse_latent_actions(model, states: ParticleState,
                            goal_proj: Optional[torch.Tensor] = None, first: int = 0) -> torch.Tensor:
     """Latent inverse-dynamics means of the transitions first..F-2 of a particle sequence.
 
-    states: {key: [B*V, F, ...]} (STATE_KEYS); goal_proj [B*V, 1, M+1, D] or None. The latent
+    states: [B*V, F, ...]; goal_proj [B*V, 1, M+1, D] or None. The latent
     action of n -> n+1 is the posterior head's output at frame n+1 of the window of the last
     <= T+1 frames ending there (the reference's sliding window; one causal pass when F <= T+1).
     Returns [B*V, F-1-first, M+1, d_c].
     """
     T = model.cfg.world.horizon
-    F = states["z_pos"].shape[1]
+    F = states.n_frames
     if F <= T + 1:
-        return model.context(*(states[k] for k in STATE_KEYS), goal_proj=goal_proj).post_mu[:, first + 1:]
+        return model.context(states, goal_proj=goal_proj).post_mu[:, first + 1:]
     out = []
     for n in range(first, F - 1):
         lo = max(0, n + 1 - T)
-        c = model.context(*(states[k][:, lo:n + 2] for k in STATE_KEYS), goal_proj=goal_proj)
+        c = model.context(states[:, lo:n + 2], goal_proj=goal_proj)
         out.append(c.post_mu[:, -1:])
     return torch.cat(out, 1)
 
@@ -234,27 +234,28 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
         valid = torch.from_numpy(item["valid"])
         for s in range(0, len(offsets), batch_windows):
             offs = offsets[s:s + batch_windows]
-            win = {k: torch.stack([v[:, o:o + W] for o in offs]).flatten(0, 1) for k, v in states.items()}
+            win = states.map(lambda v: torch.stack([v[:, o:o + W] for o in offs]).flatten(0, 1))
             g = gp.repeat(len(offs), 1, 1, 1) if gp is not None else None
             # W <= T+1: one causal pass gives both heads (as in `inverse_latent_actions`); the
             # posterior at frame t+1 and the prior at frame t are the latent action of t -> t+1
             ctx = model.context
-            h = ctx.features(ctx.tokens(*(win[k] for k in STATE_KEYS)), goal_proj=g)
-            c = ctx.decode(h, g, ctx.head_state(win["z_pos"], win["z_transp"]))
+            h = ctx.features(ctx.tokens(win), goal_proj=g)
+            c = ctx.decode(h, g, ctx.head_state(win))
             m = torch.stack([valid[o + 1:o + W] for o in offs])
             if latents != "policy":
                 zs.append(view_major(c.post_mu[:, 1:], V).cpu()[m])  # [n, W-1, N, d_c] -> [s, N, d_c]
             if latents != "inverse":
                 zps.append(view_major(c.prior_mu[:, :-1], V).cpu()[m])
             if particles:
-                parts.append(view_major(particle_changes(win["z_pos"], win["z_transp"]), V).cpu()[m])
+                parts.append(view_major(particle_changes(win.pos, win.transp), V).cpu()[m])
             if prior_inputs:  # h is already view-major ([n, W, V*(M+1), D])
                 hs.append(h[:, :-1, :n_tok].cpu()[m])
                 if gp is not None:  # each pair's episode, an index into the goal tokens
                     eps.append(torch.full((int(m.sum()),), len(gps) - 1, dtype=torch.long))
                 lvs.append(view_major(c.post_logvar[:, 1:], V).cpu()[m])
             if state:
-                sts.append(view_major(particle_state(win["z_pos"][:, :-1], win["z_transp"][:, :-1]), V).cpu()[m])
+                past = win[:, :-1]
+                sts.append(view_major(particle_state(past.pos, past.transp), V).cpu()[m])
             acts.append(torch.stack([actions[o:o + W - 1] for o in offs])[m])
     if not acts:
         raise ValueError(f"{data_dir}: split {split!r} has no transitions into real frames")

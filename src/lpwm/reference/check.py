@@ -198,12 +198,15 @@ def _rollout_checks(model: WorldModel, case: ReferenceCase) -> list[Check]:
         inp = clip if tag == "latent_action" else clip[:, :c]
         roll = model.rollout(inp, c, h, mode=tag, deterministic=True, actions=acts,
                              lang=cond["lang"], goal=cond["goal"])
-        for k in ("frames", "z_pos", "z_scale", "z_transp", "z_depth", "z_feat", "z_bg", "z_context",
-                  "render_idx_generated", "goal_proj"):
+        ours = {"frames": roll.frames,  # then z_pos, ..., z_bg: the fixtures' names
+                **{f"z_{f}": getattr(roll.state, f) for f in roll.state.FIELDS},
+                "z_context": roll.z_context, "render_idx_generated": roll.render_idx_generated,
+                "goal_proj": roll.goal_proj}
+        for k, value in ours.items():
             key = f"{tag}/{k}"
             if key in r:
                 tol = TOL_ROLLOUT_FRAMES if k == "frames" else TOL_ABS
-                out.append(_cmp("rollout/" + key, getattr(roll, k), torch.from_numpy(r[key]), tol=tol))
+                out.append(_cmp("rollout/" + key, value, torch.from_numpy(r[key]), tol=tol))
     return out
 
 

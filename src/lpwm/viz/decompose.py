@@ -57,8 +57,7 @@ def decompose(model, x: torch.Tensor) -> Decomposition:
     try:
         post = model.encode(x, deterministic=True)
         idx = post.render_idx
-        rend = model.decode_selected(post.z_pos, post.z_scale, post.z_feat, post.z_transp,
-                                     post.z_depth, post.z_bg, idx)
+        rend = model.decode_selected(post.state, idx)
     finally:
         model.train(was_training)
 
