@@ -258,7 +258,7 @@ def measure(args) -> dict:
         # Judged on CPU time on a CPU, which a shared machine's load disturbs less than wall
         # time. The least-squares line t = intercept + slope * horizon is reported beside it.
         def marginal(key):
-            return [(b[key] - a[key]) / (b["horizon"] - a["horizon"]) for a, b in zip(rows, rows[1:])]
+            return [(b[key] - a[key]) / (b["horizon"] - a["horizon"]) for a, b in zip(rows, rows[1:], strict=False)]
 
         key = "cpu_median_s" if device.type == "cpu" else "median_s"
         per_frame = [r[key] / r["horizon"] for r in rows]
@@ -266,7 +266,7 @@ def measure(args) -> dict:
         hs = [float(r["horizon"]) for r in rows]
         ts = [r[key] for r in rows]
         mh, mt = statistics.fmean(hs), statistics.fmean(ts)
-        slope = (sum((h - mh) * (t - mt) for h, t in zip(hs, ts))
+        slope = (sum((h - mh) * (t - mt) for h, t in zip(hs, ts, strict=True))
                  / max(sum((h - mh) ** 2 for h in hs), 1e-12))
         res.update(horizons=rows, marginal_per_frame_s=marginal("median_s"),
                    marginal_cpu_per_frame_s=marginal("cpu_median_s"), judged_on=key,

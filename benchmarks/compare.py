@@ -96,9 +96,9 @@ def main(argv=None) -> int:
             cpu_median_s=round(statistics.median(r["cpu_median_s"] for r in rs), 4),
             peak_rss_mb=round(statistics.median(r["peak_rss_mb"] for r in rs), 1),
             speedup_wall=round(statistics.median(
-                b["median_s"] / r["median_s"] for b, r in zip(runs[base], rs)), 3),
+                b["median_s"] / r["median_s"] for b, r in zip(runs[base], rs, strict=True)), 3),
             speedup_cpu=round(statistics.median(
-                b["cpu_median_s"] / r["cpu_median_s"] for b, r in zip(runs[base], rs)), 3),
+                b["cpu_median_s"] / r["cpu_median_s"] for b, r in zip(runs[base], rs, strict=True)), 3),
             load1=[r["load1"] for r in rs])
     print(json.dumps(dict(summary=summary, bench=args.name, base=base, rounds=args.rounds,
                           args=args.args)), flush=True)

@@ -80,6 +80,7 @@ def make_data(world: str, size: int, episodes: int, work: Path) -> Path:
 def validation_elbo(model, data: Path, cfg, max_batches: int = 20) -> float:
     """Mean loss over the first windows of the val split, posterior means off (as training)."""
     import torch
+
     from lpwm.data.dataset import WindowDataset, collate
 
     ds = WindowDataset(str(data), "val", cfg.model.world.horizon + 1)
@@ -118,6 +119,7 @@ def measure(model, data: Path, cfg, eval_episodes: int) -> dict:
 
 def train_world(world: str, args, work: Path) -> list[dict]:
     import torch
+
     from lpwm.config import apply_overrides
     from lpwm.presets import get_preset
     from lpwm.train.checkpoint import CheckpointManager

@@ -306,7 +306,7 @@ def evaluate(model, variant: str, views: int, data: Path, cond: int, horizon: in
     if gt_err is not None:  # the tracker on the ground truth itself: its own error
         out["agent_px_gt"] = gt_err
     for name, det in (("det", True), ("sampled", False)):
-        def roll(**kw):
+        def roll(det=det, **kw):
             torch.manual_seed(seed + 1)  # the same policy noise for every model and conditioning
             return conditioned_rollout(model, batch, cond, horizon, deterministic=det, **kw)
         true = roll()

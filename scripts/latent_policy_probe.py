@@ -48,8 +48,14 @@ from torch import nn
 
 from lpwm.policy.loop import action_loss
 from lpwm.policy.mapping import load_lpwm_policy
-from lpwm.policy.pairs import (encode_states, goal_images_of, images_of,
-                               inverse_latent_actions, particle_state, policy_episodes)
+from lpwm.policy.pairs import (
+    encode_states,
+    goal_images_of,
+    images_of,
+    inverse_latent_actions,
+    particle_state,
+    policy_episodes,
+)
 from lpwm.progress import progress_bar
 from lpwm.types import ParticleState
 

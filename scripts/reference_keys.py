@@ -46,7 +46,7 @@ def constructor_keywords(models_py: Path) -> dict[str, dict]:
             defaults = init.args.defaults
             if len(args) != len(defaults):
                 raise ValueError(f"{models_py}: DLP.__init__ has keywords without defaults")
-            return {a.arg: {"default": _value(d), "line": d.lineno} for a, d in zip(args, defaults)}
+            return {a.arg: {"default": _value(d), "line": d.lineno} for a, d in zip(args, defaults, strict=True)}
     raise ValueError(f"{models_py}: no class DLP")
 
 

@@ -5,6 +5,14 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_conditioning import (  # noqa: F401
+    _one_thread,
+    _particles,
+    perturb,
+    random_batch,
+    small_model_config,
+    train_steps,
+)
 
 from lpwm.config import LossConfig
 from lpwm.context import ContextModule
@@ -12,9 +20,6 @@ from lpwm.dynamics import DynamicsModule
 from lpwm.models import build_model
 from lpwm.nn.tokens import TokenPool
 from lpwm.nn.transformer import KVCache
-
-from test_conditioning import (_one_thread, _particles, perturb, random_batch,  # noqa: F401
-                              small_model_config, train_steps)
 
 
 def _modules(n_views: int = 1, **world):

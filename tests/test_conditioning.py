@@ -14,8 +14,14 @@ import numpy as np
 import pytest
 import torch
 
-from lpwm.conditioning import (TextTokens, condition_inputs, conditioned_rollout, fill_text,
-                               fold_actions, fold_goal)
+from lpwm.conditioning import (
+    TextTokens,
+    condition_inputs,
+    conditioned_rollout,
+    fill_text,
+    fold_actions,
+    fold_goal,
+)
 from lpwm.conditioning import text as text_mod
 from lpwm.conditioning.text import TextEncoder
 from lpwm.config import LossConfig, ModelConfig, ParticleConfig, WorldConfig

@@ -69,7 +69,8 @@ def test_dataloader_and_memmap_cache(root, tmp_path_factory):
     mm2 = WindowDataset(root, "val", 3, in_memory=False, cache_dir=cache)  # reuses the cache
     assert isinstance(mm2.store.frames, np.memmap) and list(cache.glob("*.npy"))
     for i in (0, 5, len(ram) - 1):
-        assert np.array_equal(ram[i]["frames"], mm2[i]["frames"]) and np.array_equal(ram[i]["actions"], mm[i]["actions"])
+        assert np.array_equal(ram[i]["frames"], mm2[i]["frames"])
+        assert np.array_equal(ram[i]["actions"], mm[i]["actions"])
     dl = torch.utils.data.DataLoader(ram, batch_size=4, shuffle=True, collate_fn=collate, drop_last=True)
     shapes = [b.frames.shape for b in dl]
     assert shapes == [(4, 3, 2, 8, 8, 3)] * (len(ram) // 4)

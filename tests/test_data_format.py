@@ -4,8 +4,15 @@ import json
 import numpy as np
 import pytest
 
-from lpwm.data.format import (DataError, DatasetWriter, Episode, load_episode, read_index, validate_dataset,
-                              write_dataset)
+from lpwm.data.format import (
+    DataError,
+    DatasetWriter,
+    Episode,
+    load_episode,
+    read_index,
+    validate_dataset,
+    write_dataset,
+)
 
 
 def _ep(T=6, V=1, size=8, seed=0, **kw):

@@ -43,7 +43,8 @@ def test_balls_deterministic_by_seed():
     a = balls.tiny_episodes(3, 10, 32, seed=5)
     b = balls.tiny_episodes(4, 10, 32, seed=5)  # episode i does not depend on how many are made
     c = balls.tiny_episodes(3, 10, 32, seed=6)
-    assert all(np.array_equal(x.frames, y.frames) and np.array_equal(x.states, y.states) for x, y in zip(a, b))
+    assert all(np.array_equal(x.frames, y.frames) and np.array_equal(x.states, y.states)
+               for x, y in zip(a, b[:3], strict=True))  # b holds one more
     assert not np.array_equal(a[0].frames, c[0].frames)
     s = balls.tiny_episodes(2, 10, 32, seed=5, stochastic=True)
     assert np.array_equal(s[0].frames, balls.tiny_episodes(1, 10, 32, seed=5, stochastic=True)[0].frames)
@@ -88,7 +89,7 @@ def test_options_are_checked():
 def test_balls_action_stores_actions_and_goal():
     eps = balls.tiny_episodes(3, 30, 32, seed=2, controlled=True)
     again = balls.tiny_episodes(3, 30, 32, seed=2, controlled=True)
-    for ep, ep2 in zip(eps, again):  # deterministic given the seed
+    for ep, ep2 in zip(eps, again, strict=True):  # deterministic given the seed
         assert np.array_equal(ep.frames, ep2.frames) and np.array_equal(ep.actions, ep2.actions)
         assert ep.actions.shape == (30, 2) and ep.actions.dtype == np.float32
         assert np.abs(ep.actions).max() <= 1.0 and np.abs(ep.actions).max() > 0.1

@@ -93,7 +93,8 @@ def test_bair_and_bair64(tmp_path):
     assert ep.states.shape == (5, 1, 3) and ep.states[4, 0].tolist() == [12, 13, 14]
 
 
-@pytest.mark.parametrize("kind, key, A", [("bridge", "instruction_embedding_t5", 3), ("langtable", "instruction_embedding", 2)])
+@pytest.mark.parametrize("kind, key, A", [("bridge", "instruction_embedding_t5", 3),
+                                          ("langtable", "instruction_embedding", 2)])
 def test_language_datasets(tmp_path, kind, key, A):
     for split, n in (("train", 2), ("valid", 1)):
         for e in range(n):

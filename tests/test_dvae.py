@@ -6,14 +6,19 @@ import dataclasses
 
 import pytest
 import torch
+from test_conditioning import (  # noqa: F401
+    _one_thread,
+    hash_encoder,
+    perturb,
+    random_batch,
+    small_model_config,
+    train_steps,
+)
 
 from lpwm.baselines.dvae import DVAEWorldModel, PatchRollout, check_dvae_config
 from lpwm.config import ConfigError, LossConfig, ModelConfig
 from lpwm.models import build_model
 from lpwm.presets import get_preset
-
-from test_conditioning import (_one_thread, hash_encoder, perturb, random_batch,  # noqa: F401
-                               small_model_config, train_steps)
 
 
 def dvae_config(n_views: int = 1, **world) -> ModelConfig:

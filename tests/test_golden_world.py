@@ -18,8 +18,12 @@ from lpwm.dynamics import DynamicsModule
 from lpwm.nn.tokens import ParticleTokenProjection
 from lpwm.nn.transformer import KVCache, SpatioTemporalTransformer
 from lpwm.reference.fixtures import reference_case_dir
-from lpwm.reference.world_keys import (configs_from_model_kwargs, is_world_key,
-                                       load_world_weights, map_world_key)
+from lpwm.reference.world_keys import (
+    configs_from_model_kwargs,
+    is_world_key,
+    load_world_weights,
+    map_world_key,
+)
 from lpwm.types import ParticleState
 
 CASES = ["lpwm", "lpwm_action", "lpwm_goal", "lpwm_multiview", "lpwm_language", "lpwm_normrgb",
@@ -89,7 +93,7 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load(name: str) -> Case:
     return Case(name)
 
@@ -149,7 +153,7 @@ def test_policy_rollout_steps(case):
         transp = (d.transp_a / (d.transp_a + d.transp_b)).unsqueeze(-1)
         new = d.mean()  # the next frame as `lpwm.rollout` generates it
         for f, v in zip(ParticleState.FIELDS,
-                        (d.pos_mu, d.scale_mu, transp, d.depth_mu, d.feat_mu, d.bg_mu)):
+                        (d.pos_mu, d.scale_mu, transp, d.depth_mu, d.feat_mu, d.bg_mu), strict=True):
             assert_close(f"policy/z_{f}[:, {n + 1}]", v[:, 0], getattr(z, f)[:, n + 1])
             assert torch.equal(getattr(new, f), v), f
 

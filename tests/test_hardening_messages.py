@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_eval import make_micro_run
+from train_standin import StandInModel, make_trainer, standin_config
 
 from lpwm.cli import main as lpwm_main
 from lpwm.data.generators.balls import tiny_dataset
 from lpwm.train.checkpoint import CheckpointError, find_checkpoint
-from test_eval import make_micro_run
-from train_standin import StandInModel, make_trainer, standin_config
 
 torch.set_num_threads(1)
 

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from train_standin import StandInModel, make_trainer, standin_config
 
 import lpwm.train.checkpoint as ck
 from lpwm.cli import main as lpwm_main
 from lpwm.train.rundir import RunDirError
 from lpwm.train.trainer import NonFiniteLossError
-from train_standin import StandInModel, make_trainer, standin_config
 
 HERE = Path(__file__).parent
 torch.set_num_threads(1)

@@ -122,7 +122,7 @@ def find_cycles(graph: dict[str, dict[str, int]]) -> list[list[str]]:
 
 
 def describe(cycle: list[str], graph: dict[str, dict[str, int]]) -> str:
-    return " -> ".join(f"{a} (line {graph[a][b]})" for a, b in zip(cycle, cycle[1:])) + f" -> {cycle[-1]}"
+    return " -> ".join(f"{a} (line {graph[a][b]})" for a, b in zip(cycle, cycle[1:], strict=False)) + f" -> {cycle[-1]}"
 
 
 def test_lpwm_has_no_import_cycle():

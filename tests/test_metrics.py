@@ -12,14 +12,19 @@ import torch
 import torch.nn.functional as F
 
 from lpwm.metrics import fvd as fvd_mod
-from lpwm.metrics.image import psnr, ssim, summarize
-from lpwm.metrics.i3d import _NumpyOnlyUnpickler, find_i3d_weights, load_i3d, same_padding
-from lpwm.metrics.lpips import (LPIPS, LIN_MD5, PerceptualLoss, find_lpips_lin, load_lpips,
-                                read_lpips_lin)
-from lpwm.metrics.vgg import VGG16Trunk, find_hed_weights, load_hed_vgg16, load_torchvision_vgg16
 from lpwm.metrics._weights import WeightsNotFoundError
+from lpwm.metrics.i3d import _NumpyOnlyUnpickler, find_i3d_weights, load_i3d, same_padding
+from lpwm.metrics.image import psnr, ssim, summarize
+from lpwm.metrics.lpips import (
+    LIN_MD5,
+    LPIPS,
+    PerceptualLoss,
+    find_lpips_lin,
+    load_lpips,
+    read_lpips_lin,
+)
+from lpwm.metrics.vgg import VGG16Trunk, find_hed_weights, load_hed_vgg16, load_torchvision_vgg16
 from lpwm.reference.fixtures import reference_case_dir
-
 
 
 def _available(finder) -> bool:
@@ -147,7 +152,7 @@ def _lpips_by_hand(trunk: VGG16Trunk, lin, x: torch.Tensor, y: torch.Tensor) -> 
         return out
 
     total = torch.zeros(x.shape[0], dtype=torch.float64)
-    for k, (a, b) in enumerate(zip(taps(x), taps(y))):
+    for k, (a, b) in enumerate(zip(taps(x), taps(y), strict=True)):
         na = a / (torch.sqrt((a ** 2).sum(1, keepdim=True)) + 1e-10)
         nb = b / (torch.sqrt((b ** 2).sum(1, keepdim=True)) + 1e-10)
         weighted = ((na - nb) ** 2 * lin[k].double().view(1, -1, 1, 1)).sum(1)
@@ -194,7 +199,7 @@ def test_torchvision_state_dict_loads_and_drives_lpips(no_user_weights, monkeypa
     hub.mkdir(parents=True)
     torch.save(state, hub / "vgg16-397923af.pth")
     loaded = load_torchvision_vgg16()
-    for a, b in zip(loaded.convs(), trunk.convs()):
+    for a, b in zip(loaded.convs(), trunk.convs(), strict=True):
         assert torch.equal(a.weight, b.weight) and torch.equal(a.bias, b.bias)
     loss = PerceptualLoss()
     assert loss.backend == "lpips"

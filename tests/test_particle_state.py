@@ -4,11 +4,10 @@ import dataclasses
 
 import pytest
 import torch
+from test_rollout_cache import _model  # a small model whose every block does something
 
 from lpwm.rollout import rollout
 from lpwm.types import ParticleState
-
-from test_rollout_cache import _model  # a small model whose every block does something
 
 
 def _state(b=2, t=5, m=3, d_obj=4, d_bg=6, seed=0) -> ParticleState:
@@ -26,7 +25,7 @@ def test_fields_are_the_canonical_order():
     assert ParticleState.FIELDS == ("pos", "scale", "transp", "depth", "feat", "bg")
     assert ParticleState.PARTICLE_FIELDS == ParticleState.FIELDS[:5]
     s = _state()
-    assert all(a is getattr(s, f) for a, f in zip(s.tensors(), s.FIELDS))
+    assert all(a is getattr(s, f) for a, f in zip(s.tensors(), s.FIELDS, strict=True))
 
 
 def test_indexing_slices_batch_and_time_of_every_field():
@@ -38,7 +37,7 @@ def test_indexing_slices_batch_and_time_of_every_field():
     assert s[:, 1:4].n_frames == 3 and s[:, 1:4].bg.shape == (2, 3, 6)
     assert s[:, -1].pos.shape == (2, 3, 2) and s[:, -1].bg.shape == (2, 6)
     one = s[:, -1][:, None]  # a frame with its time axis back
-    assert all(torch.equal(x, y) for x, y in zip(one.tensors(), s[:, -1:].tensors()))
+    assert all(torch.equal(x, y) for x, y in zip(one.tensors(), s[:, -1:].tensors(), strict=True))
     for bad in ((slice(None), slice(None), 0), (Ellipsis, 0), (0, Ellipsis)):
         with pytest.raises(IndexError, match="batch and time"):
             s[bad]
@@ -65,7 +64,7 @@ def test_cat_over_time_and_batch():
     # a state split over time and joined again is the state
     s = _state()
     back = ParticleState.cat([s[:, :2], s[:, 2:3], s[:, 3:]])
-    assert all(torch.equal(x, y) for x, y in zip(back.tensors(), s.tensors()))
+    assert all(torch.equal(x, y) for x, y in zip(back.tensors(), s.tensors(), strict=True))
     both = ParticleState.cat([a, _state(b=1, t=2, seed=3)], dim=0)
     assert both.pos.shape == (3, 2, 3, 2) and both.bg.shape == (3, 2, 6)
     with pytest.raises(ValueError, match="dim=2"):
@@ -77,7 +76,7 @@ def test_cat_over_time_and_batch():
 def test_map_detach_and_to():
     s = _state().map(lambda t: t.requires_grad_())
     doubled = s.map(lambda t: 2 * t)
-    assert all(torch.equal(x, 2 * y) for x, y in zip(doubled.tensors(), s.tensors()))
+    assert all(torch.equal(x, 2 * y) for x, y in zip(doubled.tensors(), s.tensors(), strict=True))
     assert all(t.requires_grad for t in doubled.tensors())
     assert not any(t.requires_grad for t in doubled.detach().tensors())
     moved = s.detach().to("meta")

@@ -8,7 +8,6 @@ test marked slow uses the real Python 3.8 venv with phyre and skips when there i
 from __future__ import annotations
 
 import json
-import os
 import stat
 import sys
 import textwrap
@@ -214,7 +213,8 @@ def test_protocol_cut_pad_invert_states(tmp_path, fake_venv, capsys):
     rep = phyre_real.generate(out, episodes=6, frames=15, image_size=16, seed=3, venv=str(fake_venv),
                               templates="2,0", n_tasks=2)
     assert rep["splits"] == {"train": 4, "val": 1, "test": 1} and rep["frames"] == 6 * 15
-    assert rep["attempts"] == 0 and rep["python"] == "3.8.99" and rep["simulated_frames"] == sum(40 + 5 * i for i in range(6))
+    assert rep["attempts"] == 0 and rep["python"] == "3.8.99"
+    assert rep["simulated_frames"] == sum(40 + 5 * i for i in range(6))
     spec = next(c["spec"] for c in _calls(tmp_path) if "spec" in c)
     assert spec["counts"] == [["train", 4], ["val", 1], ["test", 1]]
     assert spec["eval_setup"] == "ball_within_template" and spec["templates"] == ["00000", "00002"]

@@ -12,18 +12,30 @@ import re
 import numpy as np
 import pytest
 import torch
+from policy_micro import SIZE, micro_world, write_micro_dataset
 
 from lpwm.cli import main as lpwm_main
-from lpwm.policy.controller import ControllerConfig, LPWMController, particle_goal_distance
 from lpwm.policy.config import GCBCTrainConfig, MappingTrainConfig
+from lpwm.policy.controller import ControllerConfig, LPWMController, particle_goal_distance
 from lpwm.policy.gcbc import GCBCPolicy, train_gcbc
-from lpwm.policy.mapping import (MappingConfig, MappingNetwork, load_lpwm_policy,
-                                 load_particle_mapping, train_mapping)
-from lpwm.policy.pairs import (check_world_model, encode_states, goal_images_of, images_of,
-                               inverse_latent_actions, latent_action_pairs, particle_changes,
-                               particle_state)
+from lpwm.policy.mapping import (
+    MappingConfig,
+    MappingNetwork,
+    load_lpwm_policy,
+    load_particle_mapping,
+    train_mapping,
+)
+from lpwm.policy.pairs import (
+    check_world_model,
+    encode_states,
+    goal_images_of,
+    images_of,
+    inverse_latent_actions,
+    latent_action_pairs,
+    particle_changes,
+    particle_state,
+)
 from lpwm.policy.store import PolicyError, load_policy, save_policy
-from policy_micro import SIZE, micro_world, write_micro_dataset
 
 torch.set_num_threads(1)
 

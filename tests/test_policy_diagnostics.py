@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from policy_micro import SIZE, load_script, micro_world, write_micro_dataset
 
 from lpwm.data.dataset import EpisodeDataset, WindowDataset, collate
 from lpwm.policy.controller import rollout_actions
@@ -14,9 +15,13 @@ from lpwm.policy.diagnose import diagnose
 from lpwm.policy.gcbc import GCBCConfig, GCBCNet
 from lpwm.policy.loop import action_loss
 from lpwm.policy.mapping import MappingConfig, MappingNetwork
-from lpwm.policy.pairs import (encode_states, images_of, inverse_latent_actions,
-                               latent_action_pairs, particle_changes)
-from policy_micro import SIZE, load_script, micro_world, write_micro_dataset
+from lpwm.policy.pairs import (
+    encode_states,
+    images_of,
+    inverse_latent_actions,
+    latent_action_pairs,
+    particle_changes,
+)
 
 torch.set_num_threads(1)
 
@@ -164,7 +169,7 @@ def test_latent_policy_probe_state_target_histogram_and_cache(dataset, tmp_path,
     recs = mod.run_probe(None, got, got, steps=300, every=300, log=said.append, target="state")
     spread = (got["sim_state"] - got["sim_state"].median(0).values).abs().mean(0)
     assert recs[0]["columns"] == [0, 1] and recs[0]["spread"] == pytest.approx(spread.tolist(), rel=1e-5)
-    assert all(e < 0.5 * s for e, s in zip(recs[0]["state_error"], recs[0]["spread"]))  # it fits 8
+    assert all(e < 0.5 * s for e, s in zip(recs[0]["state_error"], recs[0]["spread"], strict=True))  # it fits 8
     assert "state error" in said[-1]
     with pytest.raises(ValueError, match="ground-truth states"):
         mod.run_probe(None, {k: v for k, v in got.items() if k != "sim_state"}, got, steps=1, target="state")

@@ -7,15 +7,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from policy_micro import SIZE, micro_world, write_micro_dataset
 
 from lpwm.config import ConfigError
 from lpwm.nn.goal_attention import GoalAttention, GoalAttentionStack
-from lpwm.policy.controller import ControllerConfig, LPWMController
 from lpwm.policy.config import GroundingConfig, MappingTrainConfig
+from lpwm.policy.controller import ControllerConfig, LPWMController
 from lpwm.policy.grounding import PriorHead, PriorObjective, batch_of, ground_latent_policy
 from lpwm.policy.mapping import load_lpwm_policy, train_mapping
 from lpwm.policy.pairs import encode_states, latent_action_pairs
-from policy_micro import SIZE, micro_world, write_micro_dataset
 
 torch.set_num_threads(1)
 
@@ -154,9 +154,10 @@ def test_ground_with_goal_attention_writes_a_policy_that_plans(dataset, tmp_path
 def test_a_world_model_trains_with_the_switch_on():
     """Trained from the start (`--set model.world.policy_goal_layers=2`): the ELBO's
     context KL reaches the goal path, and a rollout in policy mode runs with the KV cache."""
+    from test_conditioning import random_batch, small_model_config, train_steps
+
     from lpwm.config import LossConfig
     from lpwm.models import build_model
-    from test_conditioning import random_batch, small_model_config, train_steps
 
     torch.manual_seed(0)
     model = build_model(small_model_config(goal_condition=True, policy_goal_layers=2))

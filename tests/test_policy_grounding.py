@@ -7,15 +7,14 @@ import json
 
 import pytest
 import torch
+from policy_micro import micro_world, write_micro_dataset
 
 from lpwm.cli import main as lpwm_main
 from lpwm.policy.config import GroundingConfig, MappingTrainConfig
 from lpwm.policy.grounding import PriorObjective, batch_of, gaussian_kl, ground_latent_policy
 from lpwm.policy.mapping import load_lpwm_policy, train_mapping
-from lpwm.policy.pairs import (encode_states, goal_images_of, images_of,
-                               latent_action_pairs)
+from lpwm.policy.pairs import encode_states, goal_images_of, images_of, latent_action_pairs
 from lpwm.policy.store import load_policy
-from policy_micro import micro_world, write_micro_dataset
 
 torch.set_num_threads(1)
 

@@ -7,11 +7,11 @@ import json
 
 import pytest
 import torch
+from policy_micro import micro_world, write_micro_dataset
 
 import lpwm.policy.pairs_cache as pc
 from lpwm.cli import main as lpwm_main
 from lpwm.policy.pairs import latent_action_pairs
-from policy_micro import micro_world, write_micro_dataset
 
 torch.set_num_threads(1)
 

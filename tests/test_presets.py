@@ -5,8 +5,7 @@ import json
 import pytest
 
 from lpwm.config import ConfigError, LpwmConfig
-from lpwm.presets import get_preset
-from lpwm.presets import PAPER_DIR, paper_config_files, paper_preset_names
+from lpwm.presets import PAPER_DIR, get_preset, paper_config_files, paper_preset_names
 from lpwm.train.cli import build_config
 
 # the reference's configs/*.json at its commit 4cf53c4 (src/lpwm/presets/paper/README.md)

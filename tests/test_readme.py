@@ -8,7 +8,8 @@ Each block runs as one `bash -euo pipefail` script (so a failing line fails the 
 timeout of $LPWM_README_TIMEOUT seconds (default 120), in a fresh temporary folder that stands
 for the repository root: the repository's top-level files and folders are linked into it, so a
 path such as `tests/golden/dlp` means what it means from the repository root, while what a block
-creates lands in the temporary folder. $LPWM_REPO names the repository itself. The virtual environment's `bin` comes first on PATH (`lpwm`, `python`).
+creates lands in the temporary folder. $LPWM_REPO names the repository itself. The virtual
+environment's `bin` comes first on PATH (`lpwm`, `python`).
 Without README.md, or without such blocks, the test is skipped.
 """
 from __future__ import annotations

@@ -3,8 +3,14 @@
 import pytest
 import torch
 
-from lpwm.particles.decoder import (ParticleDecoder, box_origins, box_side, composite,
-                                    place_glimpses, render_boxes)
+from lpwm.particles.decoder import (
+    ParticleDecoder,
+    box_origins,
+    box_side,
+    composite,
+    place_glimpses,
+    render_boxes,
+)
 from lpwm.presets import get_preset
 from lpwm.types import ParticleState
 
@@ -27,7 +33,7 @@ def _plain(gl, pos, scale, transp, depth, bg):
 @pytest.mark.parametrize("scale_shift", [-3.0, -1.0, 0.5, 4.0])  # tiny .. full-canvas boxes
 def test_forward_equal(scale_shift):
     args = _inputs(0, scale_shift=scale_shift)
-    for a, b in zip(_plain(*args), render_boxes(*args)):
+    for a, b in zip(_plain(*args), render_boxes(*args), strict=True):
         assert a.shape == b.shape
         torch.testing.assert_close(b, a, rtol=1e-6, atol=1e-6)
 
@@ -41,7 +47,7 @@ def test_gradients_equal():
         w = torch.linspace(-1, 1, rec.numel(), dtype=rec.dtype).view_as(rec)
         ((rec * w).sum() + (masks ** 2).sum() + 0.3 * bg_mask.sum() + (fg ** 2).sum()).backward()
         grads.append([x.grad for x in xs])
-    for a, b in zip(*grads):
+    for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-10)
 
 

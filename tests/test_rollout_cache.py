@@ -9,7 +9,6 @@ from lpwm.rollout import rollout
 from lpwm.types import ParticleState
 
 
-
 def _model(**world):
     cfg = get_preset("tiny").model
     cfg.particles.image_size = 32
@@ -41,7 +40,7 @@ def _compare(model, cond, horizon, mode, deterministic=True, **kw):
     cached = rollout(model, clip, cond, horizon, mode, deterministic, use_cache=True, **kw)
     for f, a, b in [("frames", plain.frames, cached.frames),
                     ("z_context", plain.z_context, cached.z_context),
-                    *zip(plain.state.FIELDS, plain.state.tensors(), cached.state.tensors())]:
+                    *zip(plain.state.FIELDS, plain.state.tensors(), cached.state.tensors(), strict=True)]:
         assert a.shape == b.shape, f
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=f"{mode} cond={cond}: {f}")
     assert torch.equal(plain.render_idx_generated, cached.render_idx_generated)
@@ -113,7 +112,7 @@ def test_last_only_equals_the_last_frame_of_the_full_pass():
         last = tr(x, c, cache=last_cache, last_only=True)
     assert last.shape == (2, 1, 6, 3)
     torch.testing.assert_close(last, full[:, -1:], rtol=1e-5, atol=1e-6)
-    for a, b in zip(full_cache.keys + full_cache.values, last_cache.keys + last_cache.values):
+    for a, b in zip(full_cache.keys + full_cache.values, last_cache.keys + last_cache.values, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)  # every frame's keys/values
 
 
@@ -146,8 +145,8 @@ def test_frame_plus_position_modulations_equal_the_modulations():
     with torch.no_grad():
         ref = tr.modulations(c, 2, 5)
         split = tr.frame_modulations(c) + tr.position_modulations(2, 5)
-        for a, b in zip(ref.blocks, split.blocks):
-            for u, v in zip(a, b):
+        for a, b in zip(ref.blocks, split.blocks, strict=True):
+            for u, v in zip(a, b, strict=True):
                 torch.testing.assert_close(v, u, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(split.head, ref.head, rtol=1e-5, atol=1e-6)
         parts = [tr.frame_modulations(c[:, i:i + 1]) for i in range(5)]

@@ -18,13 +18,19 @@ import pytest
 import torch
 from safetensors.torch import load_file
 from torch import nn
+from train_standin import (
+    KILL_STEP,
+    StandInModel,
+    TinyWindows,
+    make_trainer,
+    standin_config,
+    tiny_collate,
+)
 
 import lpwm.train.checkpoint as ck
-from lpwm.config import ConfigError
 from lpwm.cli import main as lpwm_main
+from lpwm.config import ConfigError
 from lpwm.train.trainer import NonFiniteLossError
-from train_standin import (KILL_STEP, StandInModel, TinyWindows, make_trainer, standin_config,
-                           tiny_collate)
 
 HERE = Path(__file__).parent
 torch.set_num_threads(1)
@@ -97,7 +103,7 @@ def test_stop_and_resume_is_exact(tmp_path):
     assert resumed.model.warmup_calls == 0
     run = tmp_path / "run"
     assert json.loads((run / "config.json").read_text())["train"]["steps"] == 6
-    notes = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    notes = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert any("train.steps: 3 -> 6" in n.get("message", "") for n in notes)
 
 
@@ -133,8 +139,8 @@ def test_nan_guard_stops_at_the_step_naming_the_terms(tmp_path):
     last = ck.CheckpointManager(tmp_path / "run" / "checkpoints").load("last")
     assert last.step == 4
     assert all(torch.isfinite(t).all() for t in last.model_state.values())
-    records = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().split("\n")
-               if l]
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().split("\n")
+               if line]
     assert records[-1]["kind"] == "nonfinite" and records[-1]["step"] == 5
 
 
@@ -393,7 +399,8 @@ def test_transparency_warmup_holds_back_only_the_head_for_n_steps(tmp_path):
     model = _StandInWithTransparency()
     last = model.encoder.particle_attribute_enc.obj_on_head[2].weight
     first = model.encoder.particle_attribute_enc.obj_on_head[0].weight
-    start_last, start_first, start_enc = last.detach().clone(), first.detach().clone(), model.enc.weight.detach().clone()
+    start_last, start_first = last.detach().clone(), first.detach().clone()
+    start_enc = model.enc.weight.detach().clone()
     trainer = make_trainer(tmp_path / "a", standin_config(steps=3, transparency_warmup=3), model=model)
     trainer.fit()
     assert torch.equal(last.detach(), start_last)  # held back for all three steps

@@ -12,16 +12,23 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from test_eval import load_micro, make_micro_run
 
 from lpwm.cli import main as lpwm_main
 from lpwm.data.dataset import EpisodeDataset, collate
 from lpwm.data.generators.balls import tiny_dataset
-from lpwm.viz.decompose import (boxes_from_masks, boxes_from_scales, decompose, nms,
-                                save_batch_grid, segmentation, select_particles)
+from lpwm.viz.decompose import (
+    boxes_from_masks,
+    boxes_from_scales,
+    decompose,
+    nms,
+    save_batch_grid,
+    segmentation,
+    select_particles,
+)
 from lpwm.viz.draw import palette, tile
 from lpwm.viz.report import loss_charts, write_report
 from lpwm.viz.svg import line_chart, nice_ticks
-from test_eval import load_micro, make_micro_run
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,12 @@ import torch
 
 import lpwm.metrics.vgg as vgg
 from lpwm.metrics._weights import WeightsNotFoundError, download_to_hub_cache
-from lpwm.metrics.vgg import TORCHVISION_FILE, VGG16Trunk, find_torchvision_vgg16, load_torchvision_vgg16
+from lpwm.metrics.vgg import (
+    TORCHVISION_FILE,
+    VGG16Trunk,
+    find_torchvision_vgg16,
+    load_torchvision_vgg16,
+)
 
 
 def _empty_cache(monkeypatch, tmp_path) -> Path:
@@ -43,7 +48,7 @@ def test_cache_hit_needs_no_network(hub):
     trunk = _trunk_file(hub / TORCHVISION_FILE, seed=1)
     assert find_torchvision_vgg16() == hub / TORCHVISION_FILE
     loaded = load_torchvision_vgg16()
-    assert all(torch.equal(a.weight, b.weight) for a, b in zip(loaded.convs(), trunk.convs()))
+    assert all(torch.equal(a.weight, b.weight) for a, b in zip(loaded.convs(), trunk.convs(), strict=True))
 
 
 def test_offline_keeps_the_message_and_never_downloads(hub, monkeypatch):

@@ -2,8 +2,8 @@
 
 The stand-in model honours the contract of the models lpwm.models builds
 (compute_loss(batch, loss_cfg, warmup) -> (scalar loss, float logs)) and, like a VAE, draws
-noise and dropout masks from the torch RNG, so that exact resumption is really tested. Run as a script it is the worker of the
-subprocess tests:
+noise and dropout masks from the torch RNG, so that exact resumption is really tested. Run as a
+script it is the worker of the subprocess tests:
 
     python -m torch.distributed.run --standalone --nproc_per_node 2 tests/train_standin.py ddp OUT
     python tests/train_standin.py kill RUN     # SIGKILLs itself while writing a checkpoint

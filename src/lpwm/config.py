@@ -291,7 +291,7 @@ class LpwmConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
-    def validate(self) -> "LpwmConfig":
+    def validate(self) -> LpwmConfig:
         self.model.validate("model")
         self.loss.validate("loss")
         self.data.validate("data")
@@ -308,13 +308,13 @@ class LpwmConfig:
         return text
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "LpwmConfig":
+    def from_dict(cls, d: dict[str, Any]) -> LpwmConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"expected a config object, got {type(d).__name__}")
         return _from_dict(cls, d, "").validate()
 
     @classmethod
-    def from_json(cls, path: str | Path) -> "LpwmConfig":
+    def from_json(cls, path: str | Path) -> LpwmConfig:
         path = Path(path)
         try:
             data = json.loads(path.read_text())
@@ -352,7 +352,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(f"{key}: expected {len(args)} values, got {len(value)}")
-        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true/false, got {value!r}")

@@ -20,9 +20,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 from lpwm.config import LpwmConfig
 from lpwm.presets import get_preset
@@ -164,8 +165,14 @@ def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
 
     from lpwm.eval.generate import rollout_video, write_video
     from lpwm.eval.loading import load_checkpoint_model
-    from lpwm.eval.protocol import (EvalSettings, clip_batches, evaluate, format_table,
-                                    model_inputs, save_results)
+    from lpwm.eval.protocol import (
+        EvalSettings,
+        clip_batches,
+        evaluate,
+        format_table,
+        model_inputs,
+        save_results,
+    )
     from lpwm.train.trainer import Trainer
     from lpwm.viz.decompose import decompose, decomposition_grid
     from lpwm.viz.draw import save_png

@@ -56,7 +56,7 @@ class DynamicsOut:
     bg_mu: torch.Tensor
     bg_logvar: torch.Tensor
 
-    def last(self) -> "DynamicsOut":
+    def last(self) -> DynamicsOut:
         """The prediction from the last input frame only (time axis kept, length 1)."""
         return DynamicsOut(*(getattr(self, f)[:, -1:] for f in self.__dataclass_fields__))
 

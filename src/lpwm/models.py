@@ -18,7 +18,7 @@ imports the model classes to choose between them; they never import it.
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from torch import nn
 

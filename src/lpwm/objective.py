@@ -10,7 +10,8 @@ times 1/(T+1).
 from __future__ import annotations
 
 import math
-from typing import Callable, Optional
+from collections.abc import Callable
+from typing import Optional
 
 import torch
 
@@ -145,14 +146,20 @@ def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bo
             s = per_frame(t)
             return (s * fw[:, sl]).sum() / b if use_mask else s.sum() / b
 
-        kp_d = dyn_sum(wt * kl_gauss(enc.pos_mu[:, sl], enc.offset_logvar[:, sl], d.pos_mu[:, dl], d.pos_logvar[:, dl]))
-        sc_d = dyn_sum(wt * kl_gauss(enc.scale_mu[:, sl], enc.scale_logvar[:, sl], d.scale_mu[:, dl], d.scale_logvar[:, dl]))
-        de_d = dyn_sum(wt * kl_gauss(enc.depth_mu[:, sl], enc.depth_logvar[:, sl], d.depth_mu[:, dl], d.depth_logvar[:, dl]))
-        fe_d = dyn_sum(wt * kl_gauss(enc.feat_mu[:, sl], enc.feat_logvar[:, sl], d.feat_mu[:, dl], d.feat_logvar[:, dl]))
-        ob_d = dyn_sum(kl_beta(enc.transp_a[:, sl], enc.transp_b[:, sl], d.transp_a[:, dl, :, None], d.transp_b[:, dl, :, None]))
+        kp_d = dyn_sum(wt * kl_gauss(enc.pos_mu[:, sl], enc.offset_logvar[:, sl],
+                                     d.pos_mu[:, dl], d.pos_logvar[:, dl]))
+        sc_d = dyn_sum(wt * kl_gauss(enc.scale_mu[:, sl], enc.scale_logvar[:, sl],
+                                     d.scale_mu[:, dl], d.scale_logvar[:, dl]))
+        de_d = dyn_sum(wt * kl_gauss(enc.depth_mu[:, sl], enc.depth_logvar[:, sl],
+                                     d.depth_mu[:, dl], d.depth_logvar[:, dl]))
+        fe_d = dyn_sum(wt * kl_gauss(enc.feat_mu[:, sl], enc.feat_logvar[:, sl],
+                                     d.feat_mu[:, dl], d.feat_logvar[:, dl]))
+        ob_d = dyn_sum(kl_beta(enc.transp_a[:, sl], enc.transp_b[:, sl],
+                               d.transp_a[:, dl, :, None], d.transp_b[:, dl, :, None]))
         bg_d = dyn_sum(kl_gauss(enc.bg_mu[:, sl], enc.bg_logvar[:, sl], d.bg_mu[:, dl], d.bg_logvar[:, dl]))
         kl_dyn = kp_d + sc_d + de_d + fe_d + ob_d + bg_d
-        kl_ctx = dyn_sum(kl_gauss(ctx.post_mu[:, sl], ctx.post_logvar[:, sl], ctx.prior_mu[:, dl], ctx.prior_logvar[:, dl]))
+        kl_ctx = dyn_sum(kl_gauss(ctx.post_mu[:, sl], ctx.post_logvar[:, sl],
+                                  ctx.prior_mu[:, dl], ctx.prior_logvar[:, dl]))
         logs.update(loss_kl_kp_dyn=kp_d, loss_kl_scale_dyn=sc_d, loss_kl_depth_dyn=de_d,
                     loss_kl_feat_dyn=fe_d, loss_kl_obj_on_dyn=ob_d, loss_kl_score_dyn=x.new_zeros(()))
     scale = 0.1 if cfg.recon == "mse" else 0.01

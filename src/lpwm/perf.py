@@ -32,7 +32,7 @@ _M_MMAP_MAX_DEFAULT = 65536
 _M_TRIM_THRESHOLD_DEFAULT = 128 * 1024
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def cpu_flags() -> frozenset[str]:
     """The CPU feature flags of /proc/cpuinfo (empty off Linux or when unreadable)."""
     try:

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import IO, Any, Iterable, Optional
+from collections.abc import Iterable
+from typing import IO, Any, Optional
 
 from tqdm import tqdm
 

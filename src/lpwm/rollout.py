@@ -28,6 +28,7 @@ same result up to float rounding.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Optional
 
 import torch
@@ -268,12 +269,7 @@ def _gt_windows(model, gt: ParticleState, starts, actions, lang, goal_proj,
     for i in range(0, len(starts), per_call):
         los = starts[i:i + per_call]
         w = len(los)
-
-        def windows(t):  # [B*V, F, ...] -> [B*w*V, length, ...], order (scene, window, view)
-            s = torch.stack([t[:, lo:lo + length] for lo in los], 1)  # [B*V, w, length, ...]
-            s = s.view(bv // v, v, *s.shape[1:]).transpose(1, 2)
-            return s.reshape(-1, *s.shape[3:])
-
+        windows = partial(_windows, starts=los, length=length, n_views=v)
         gp = None
         if goal_proj is not None:
             gp = goal_proj[:, None].expand(-1, w, *goal_proj.shape[1:])
@@ -284,14 +280,25 @@ def _gt_windows(model, gt: ParticleState, starts, actions, lang, goal_proj,
             lg = TextTokens(lg, msk[:bv // v].repeat_interleave(w, 0))
         c = model.context(gt.map(windows), actions=None if actions is None else windows(actions),
                           lang=lg, goal_proj=gp, last_only=True, mod_cache=mods)
-
-        def last(t):  # [B*w*V, length, M+1, d] -> [B*V, w, M+1, d]
-            t = t[:, -1].reshape(bv // v, w, v, *t.shape[2:]).transpose(1, 2)
-            return t.reshape(bv, w, *t.shape[3:])
-        mus.append(last(c.post_mu))
-        lvs.append(last(c.post_logvar))
+        mus.append(_last_of_windows(c.post_mu, w, v))
+        lvs.append(_last_of_windows(c.post_logvar, w, v))
     if not mus:
         shape = (bv, 0, model.cfg.particles.n_particles + 1, model.cfg.world.context_dim)
         empty = gt.pos.new_empty(shape)
         return empty, empty
     return torch.cat(mus, 1), torch.cat(lvs, 1)
+
+
+def _windows(t: torch.Tensor, starts, length: int, n_views: int) -> torch.Tensor:
+    """The windows [lo, lo + length) of t [B*V, F, ...] for lo in `starts`:
+    [B*w*V, length, ...], ordered (scene, window, view)."""
+    s = torch.stack([t[:, lo:lo + length] for lo in starts], 1)  # [B*V, w, length, ...]
+    s = s.view(s.shape[0] // n_views, n_views, *s.shape[1:]).transpose(1, 2)
+    return s.reshape(-1, *s.shape[3:])
+
+
+def _last_of_windows(t: torch.Tensor, w: int, n_views: int) -> torch.Tensor:
+    """The last frame of each of w windows (`_windows` order) [B*w*V, length, M+1, d] ->
+    [B*V, w, M+1, d]."""
+    t = t[:, -1].reshape(t.shape[0] // (w * n_views), w, n_views, *t.shape[2:]).transpose(1, 2)
+    return t.reshape(-1, w, *t.shape[3:])

@@ -32,9 +32,10 @@ import socket
 import tempfile
 import time
 import warnings
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path, PurePosixPath, PureWindowsPath
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -402,7 +403,7 @@ class FolderLock:
     def held(self) -> bool:
         return self._fd is not None
 
-    def acquire(self, what: str = "folder") -> "FolderLock":
+    def acquire(self, what: str = "folder") -> FolderLock:
         import fcntl
 
         if self._fd is not None:
@@ -414,7 +415,7 @@ class FolderLock:
             holder = _read_holder(fd)
             os.close(fd)
             raise FolderBusyError(f"{self.folder}: another lpwm process{holder} is writing this "
-                                  f"{what}; wait for it to finish (or stop it) and try again")
+                                  f"{what}; wait for it to finish (or stop it) and try again") from None
         try:
             os.ftruncate(fd, 0)
             os.write(fd, f"pid {os.getpid()} on {socket.gethostname()} since "
@@ -429,7 +430,7 @@ class FolderLock:
             os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = None
 
-    def __enter__(self) -> "FolderLock":
+    def __enter__(self) -> FolderLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:

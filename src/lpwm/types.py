@@ -4,8 +4,9 @@ Shapes: B batch, T frames, V views, M particles, H x W images. Positions are (y,
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields, replace
-from typing import Callable, ClassVar, Optional, Sequence
+from typing import ClassVar, Optional
 
 import torch
 
@@ -48,10 +49,10 @@ class Batch:
     valid: Optional[torch.Tensor] = None
     states: Optional[torch.Tensor] = None
 
-    def to(self, device, non_blocking: bool = False) -> "Batch":
+    def to(self, device, non_blocking: bool = False) -> Batch:
         return _map(self, lambda t: t.to(device, non_blocking=non_blocking))
 
-    def pin_memory(self) -> "Batch":
+    def pin_memory(self) -> Batch:
         return _map(self, lambda t: t.pin_memory())
 
     def images(self, dtype=torch.float32) -> torch.Tensor:
@@ -101,7 +102,7 @@ class ParticleState:
     FIELDS: ClassVar[tuple[str, ...]] = ("pos", "scale", "transp", "depth", "feat", "bg")
     PARTICLE_FIELDS: ClassVar[tuple[str, ...]] = FIELDS[:-1]  # the fields with a particle axis
 
-    def map(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> "ParticleState":
+    def map(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> ParticleState:
         """A new state with `fn` applied to every field (in the canonical order)."""
         return ParticleState(*(fn(getattr(self, f)) for f in self.FIELDS))
 
@@ -109,16 +110,16 @@ class ParticleState:
         """The fields in the canonical order."""
         return tuple(getattr(self, f) for f in self.FIELDS)
 
-    def __getitem__(self, index) -> "ParticleState":
+    def __getitem__(self, index) -> ParticleState:
         return self.map(lambda t: t[_leading(index)])
 
-    def __setitem__(self, index, other: "ParticleState") -> None:
+    def __setitem__(self, index, other: ParticleState) -> None:
         index = _leading(index)
         for f in self.FIELDS:
             getattr(self, f)[index] = getattr(other, f)
 
     @staticmethod
-    def cat(states: Sequence["ParticleState"], dim: int = 1) -> "ParticleState":
+    def cat(states: Sequence[ParticleState], dim: int = 1) -> ParticleState:
         """Concatenation over time (dim 1, the default) or over the batch (dim 0)."""
         if dim not in (0, 1):
             raise ValueError(f"dim={dim}: ParticleState concatenates over the batch (0) or "
@@ -133,10 +134,10 @@ class ParticleState:
         """T, the length of the time axis (axis 1)."""
         return self.pos.shape[1]
 
-    def detach(self) -> "ParticleState":
+    def detach(self) -> ParticleState:
         return self.map(torch.Tensor.detach)
 
-    def to(self, device, non_blocking: bool = False) -> "ParticleState":
+    def to(self, device, non_blocking: bool = False) -> ParticleState:
         return self.map(lambda t: t.to(device, non_blocking=non_blocking))
 
 

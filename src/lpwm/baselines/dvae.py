@@ -46,8 +46,8 @@ from lpwm.nn.layers import mlp2, norm_mlp
 from lpwm.nn.transformer import KVCache
 from lpwm.objective import _frame_weights, kl_gauss, reconstruction_error
 from lpwm.rollout import rollout_lengths
-from lpwm.world_model import WorldModel
 from lpwm.utils import sample_gauss
+from lpwm.world_model import WorldModel
 
 
 def check_dvae_config(p: ParticleConfig, prefix: str = "model.particles") -> int:

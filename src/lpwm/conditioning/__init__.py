@@ -6,10 +6,23 @@
 
 Nothing heavy is imported here: `transformers` loads only when a text encoder is built.
 """
-from lpwm.conditioning.helpers import (ConditionInputs, condition_inputs, conditioned_rollout,
-                                       fill_text, fold_actions, fold_goal, text_tokens)
-from lpwm.conditioning.text import (MiniLMEncoder, T5Encoder, TextEncoder, TextEncoderError,
-                                    get_text_encoder, text_encoder_for)
+from lpwm.conditioning.helpers import (
+    ConditionInputs,
+    condition_inputs,
+    conditioned_rollout,
+    fill_text,
+    fold_actions,
+    fold_goal,
+    text_tokens,
+)
+from lpwm.conditioning.text import (
+    MiniLMEncoder,
+    T5Encoder,
+    TextEncoder,
+    TextEncoderError,
+    get_text_encoder,
+    text_encoder_for,
+)
 from lpwm.nn.tokens import TextTokens
 
 __all__ = ["ConditionInputs", "MiniLMEncoder", "T5Encoder", "TextEncoder", "TextEncoderError",

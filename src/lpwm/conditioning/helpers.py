@@ -16,14 +16,15 @@ conditioning given explicitly.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 import torch
 
-from lpwm.config import WorldConfig
 from lpwm.conditioning.text import TextEncoder, text_encoder_for
+from lpwm.config import WorldConfig
 from lpwm.nn.tokens import TextTokens
 from lpwm.types import Batch
 

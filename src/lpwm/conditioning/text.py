@@ -24,8 +24,9 @@ Encoders run without gradients, in eval mode, on the CPU; the result is moved wh
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import torch
 
@@ -65,7 +66,7 @@ class TextEncoder:
             raise ValueError("encode() needs at least one instruction")
         new = [t for t in dict.fromkeys(texts) if t not in self._cache]
         if new:
-            for t, e in zip(new, self._embed(new)):
+            for t, e in zip(new, self._embed(new), strict=True):
                 self._cache[t] = e.detach().float().cpu()
         embs = [self._cache[t] for t in texts]
         k = max(e.shape[0] for e in embs)

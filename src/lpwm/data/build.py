@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Optional
 
 from lpwm.data.format import DataError, DatasetWriter, Episode, building
 from lpwm.progress import progress_bar

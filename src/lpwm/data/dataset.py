@@ -16,8 +16,8 @@ from __future__ import annotations
 import json
 import os
 import warnings
-from pathlib import Path
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -127,7 +127,8 @@ class _SplitStore:
             os.replace(key_tmp, cache[1])
             self.frames = np.load(cache[0], mmap_mode="r")
         # frames after the first done of an episode are padding carried by the file
-        first_done = np.array([s + int(np.argmax(self.done[s:t])) for s, t in zip(self.starts[:-1], self.starts[1:])])
+        first_done = np.array([s + int(np.argmax(self.done[s:t]))
+                               for s, t in zip(self.starts[:-1], self.starts[1:], strict=True)])
         self.real_end = first_done + 1
         self.valid = np.ones(F, np.bool_)
         for e in range(len(keep)):
@@ -241,7 +242,7 @@ class WindowDataset(Dataset):
     def __len__(self) -> int:
         return len(self._ep)
 
-    def __getitems__(self, indices) -> "StackedItems":
+    def __getitems__(self, indices) -> StackedItems:
         """Many windows in one gather (the DataLoader calls this for each batch)."""
         idx = np.asarray(indices, dtype=np.int64)
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
@@ -294,7 +295,8 @@ def _pad_time(items: list, key: str, L: int, fill) -> np.ndarray:
     for it in items:
         x = it[key]
         if len(x) < L:
-            tail = np.repeat(x[-1:], L - len(x), axis=0) if fill is None else np.full((L - len(x), *x.shape[1:]), fill, x.dtype)
+            tail = (np.repeat(x[-1:], L - len(x), axis=0) if fill is None
+                    else np.full((L - len(x), *x.shape[1:]), fill, x.dtype))
             x = np.concatenate([x, tail])
         out.append(x)
     return np.stack(out)

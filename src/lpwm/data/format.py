@@ -22,10 +22,11 @@ import os
 import re
 import shutil
 import zipfile
+from collections.abc import Iterable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Optional
 
 import numpy as np
 
@@ -72,7 +73,7 @@ class Episode:
     def length(self) -> int:
         return int(self.frames.shape[0])
 
-    def checked(self, where: str = "episode") -> "Episode":
+    def checked(self, where: str = "episode") -> Episode:
         """Return a copy with normalised dtypes, or raise DataError naming `where` and the field.
 
         Float fields accept any real dtype and are cast to float32 (non-finite values are
@@ -316,7 +317,7 @@ def check_split(root: Path, split: str, info: dict) -> dict:
     return info
 
 
-def check_episode(ep: "Episode", path: Path, length: int, header: dict, split: str) -> "Episode":
+def check_episode(ep: Episode, path: Path, length: int, header: dict, split: str) -> Episode:
     """What `lpwm data info` and the loaders check of one episode read from `path`: dtypes and
     shapes (`Episode.checked`), the length the index gives, and the views, image size,
     conditioning and sizes of its split's header. Returns the checked episode; DataError naming
@@ -428,7 +429,7 @@ class DatasetWriter:
         }
         _write_json_atomic(ip, index)
 
-    def __enter__(self) -> "DatasetWriter":
+    def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -516,7 +517,7 @@ class ValidationReport:
     def ok(self) -> bool:
         return not self.errors
 
-    def raise_if_invalid(self) -> "ValidationReport":
+    def raise_if_invalid(self) -> ValidationReport:
         if self.errors:
             more = f" (+{len(self.errors) - 10} more)" if len(self.errors) > 10 else ""
             raise DataError(f"{self.root}: invalid dataset:\n  " + "\n  ".join(self.errors[:10]) + more)

@@ -21,14 +21,24 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
+
 from lpwm.data.build import BuildReport, build_dataset
 from lpwm.data.format import DataError, Episode
 from lpwm.data.generators.common import split_counts
-from lpwm.data.images import IMAGE_EXTS, VIDEO_EXTS, list_images, load_images, natural_key, read_video, resize_frames
+from lpwm.data.images import (
+    IMAGE_EXTS,
+    VIDEO_EXTS,
+    list_images,
+    load_images,
+    natural_key,
+    read_video,
+    resize_frames,
+)
 
 
 def find_sources(src) -> tuple[list[tuple[str, Path, str]], list[str]]:

@@ -81,7 +81,8 @@ def _model_xml(image_size: int, size: float, stick_radius: float = STICK_RADIUS)
   <worldbody>
     <light directional="true" pos="0 -0.5 2" dir="0 0.3 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
     <geom name="floor" type="plane" pos="0 0 -0.001" size="3 3 0.1" rgba="0.3 0.3 0.33 1"/>
-    <geom name="table" type="box" pos="0 0 -0.0005" size="{t} {t} 0.0005" rgba="0.82 0.8 0.74 1" contype="0" conaffinity="0"/>
+    <geom name="table" type="box" pos="0 0 -0.0005" size="{t} {t} 0.0005" rgba="0.82 0.8 0.74 1"
+          contype="0" conaffinity="0"/>
     {walls}
     {cams}
     <body name="stick" pos="0 0 0.055">
@@ -140,7 +141,8 @@ class PusherEnv(gym.Env):
         self.render_mode = render_mode
         self.cameras = list(CAMERAS)[: self.views]
         self.mujoco = import_mujoco()
-        self.model = self.mujoco.MjModel.from_xml_string(_model_xml(self.image_size, self.object_size, self.stick_radius))
+        self.model = self.mujoco.MjModel.from_xml_string(
+            _model_xml(self.image_size, self.object_size, self.stick_radius))
         self.data = self.mujoco.MjData(self.model)
         self._renderer = None
         self._n_sub = 25  # 0.05 s per control step
@@ -251,7 +253,7 @@ class PusherEnv(gym.Env):
         shapes = [SHAPES[int(rng.integers(len(SHAPES)))] for _ in range(n)]
         used = {s: 0 for s in SHAPES}
         self.objects = []
-        for color, shape in zip(colors, shapes):
+        for color, shape in zip(colors, shapes, strict=True):
             self.objects.append({"color": str(color), "shape": shape, "slot": (shape, used[shape])})
             used[shape] += 1
         self.mujoco.mj_resetData(self.model, self.data)

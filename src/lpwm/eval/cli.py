@@ -73,7 +73,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "latent-action-conditioned prediction and the policy rollout(s) side by side."),
         epilog="examples:\n"
                "  lpwm generate runs/tiny --data data/balls --cond 4 --horizon 20 --out out.mp4\n"
-               "  lpwm generate runs/tiny --data data/balls --cond 4 --horizon 20 --sample --samples 3 --overlay --out out.gif\n"
+               "  lpwm generate runs/tiny --data data/balls --cond 4 --horizon 20 --sample --samples 3 "
+               "--overlay --out out.gif\n"
                "  lpwm generate runs/tiny --image frame.png --cond 1 --horizon 20 --sample --out out.gif")
     _common(p, data_required=False)
     p.add_argument("--cond", type=int, required=True, metavar="C", help="conditioning frames (1..T+1)")

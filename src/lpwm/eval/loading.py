@@ -6,7 +6,6 @@ way a path can be wrong into one `ValueError` whose message names the path (the 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Tuple
 
 import torch
 
@@ -15,7 +14,7 @@ from lpwm.utils import resolve_device
 
 
 def load_checkpoint_model(path, which: str = "last", device: str | torch.device = "cpu"
-                          ) -> Tuple[torch.nn.Module, LpwmConfig]:
+                          ) -> tuple[torch.nn.Module, LpwmConfig]:
     """The model of a checkpoint in eval mode, and its resolved config.
 
     path: a run folder (its `which` checkpoint: "last", "best_elbo" or "best_lpips") or one

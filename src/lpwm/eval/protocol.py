@@ -26,9 +26,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Optional
 
 import numpy as np
 import torch
@@ -90,13 +91,13 @@ class ModelInputs:
     goal: Optional[torch.Tensor] = None
     views: int = 1
 
-    def clips(self, lo: int, hi: int) -> "ModelInputs":
+    def clips(self, lo: int, hi: int) -> ModelInputs:
         """The inputs of clips lo..hi-1 (all their views)."""
         v = slice(lo * self.views, hi * self.views)
         return ModelInputs(self.x[v], _rows(self.actions, v), _rows(self.lang, slice(lo, hi)),
                            _rows(self.goal, v), self.views)
 
-    def repeat(self, k: int) -> "ModelInputs":
+    def repeat(self, k: int) -> ModelInputs:
         """Every clip k times, sample-major (clips.repeat(k, ...))."""
         return ModelInputs(*(_repeat(t, k) for t in (self.x, self.actions, self.lang, self.goal)), self.views)
 
@@ -339,9 +340,8 @@ def evaluate(model, data_root, settings: EvalSettings, *, feature_fn: Optional[C
 def fvd_of_samples(model, data_root, settings: EvalSettings, feature_fn: Callable,
                    device: torch.device, progress: bool = False) -> dict:
     """FVD between the test clips (repeated `samples` times) and sampled rollouts of them."""
-    from lpwm.progress import progress_bar
-
     from lpwm.metrics.fvd import frechet_distance, video_features
+    from lpwm.progress import progress_bar
 
     cond, pred, k = settings.cond, settings.pred, settings.samples
     batches, _, n_clips = clip_batches(data_root, settings.split, cond + pred, settings.batch_size,
@@ -413,7 +413,7 @@ def format_table(results: dict) -> str:
     widths = [max(len(r[i]) for r in rows) for i in range(3)]
     lines = [head]
     for i, r in enumerate(rows):
-        lines.append("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
+        lines.append("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     d = results.get("discovery")

@@ -13,8 +13,9 @@ import importlib.util
 import os
 import socket
 import sys
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable, Optional, Union
+from typing import Optional, Union
 
 PathLike = Union[str, os.PathLike]
 OFFLINE_ENV = "LPWM_OFFLINE"

@@ -19,7 +19,8 @@ mapping [B, 3, T, 224, 224] in [-1, 1] to [B, D] (tests inject a tiny random net
 from __future__ import annotations
 
 import math
-from typing import Callable, Optional, Tuple
+from collections.abc import Callable
+from typing import Optional
 
 import numpy as np
 import torch
@@ -85,7 +86,7 @@ def video_features(videos: torch.Tensor, feature_fn: Optional[FeatureFn] = None,
     return np.concatenate(out, axis=0)
 
 
-def gaussian_stats(feats: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def gaussian_stats(feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean [D] and unbiased covariance [D, D] of features [N, D]."""
     feats = np.asarray(feats, dtype=np.float64)
     return feats.mean(axis=0), np.atleast_2d(np.cov(feats, rowvar=False))

@@ -18,7 +18,8 @@ into one frame axis, so the functions return [N] with N the product of the leadi
 """
 from __future__ import annotations
 
-from typing import Dict, Iterable, Union
+from collections.abc import Iterable
+from typing import Union
 
 import torch
 from torchmetrics.functional.image import structural_similarity_index_measure
@@ -27,7 +28,7 @@ SSIM_KERNEL = 11
 SSIM_SIGMA = 1.5
 
 
-def _frames(pred: torch.Tensor, target: torch.Tensor) -> "tuple[torch.Tensor, torch.Tensor]":
+def _frames(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Check shapes, flatten [..., C, H, W] to [N, C, H, W], clamp to [0, 1] in float32 or wider."""
     if pred.shape != target.shape:
         raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)} differ")
@@ -73,7 +74,7 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, border: str = "valid") -> tor
     return full[..., r:-r, r:-r].flatten(1).mean(dim=1)
 
 
-def summarize(values: Union[torch.Tensor, Iterable[torch.Tensor]]) -> Dict[str, float]:
+def summarize(values: Union[torch.Tensor, Iterable[torch.Tensor]]) -> dict[str, float]:
     """Mean and unbiased std over all frames, flat: {"mean": m, "std": s}.
 
     `values` is a tensor of per-frame values (any shape, flattened) or an iterable of them (for

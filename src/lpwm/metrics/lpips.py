@@ -26,8 +26,9 @@ ships in a package. Its values are not LPIPS and are not comparable with publish
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional, Sequence
+from typing import Optional
 
 import torch
 from torch import nn
@@ -57,7 +58,7 @@ def feature_distance(fx: Sequence[torch.Tensor], fy: Sequence[torch.Tensor],
     of shape [C_k]; None means all ones), mean over positions; then the sum over layers.
     """
     total = 0.0
-    for k, (a, b) in enumerate(zip(fx, fy)):
+    for k, (a, b) in enumerate(zip(fx, fy, strict=True)):
         diff = (normalize_channels(a) - normalize_channels(b)).pow(2)
         if weights is not None:
             diff = diff * weights[k].view(1, -1, 1, 1)
@@ -76,7 +77,7 @@ def find_lpips_lin(path: Optional[PathLike] = None) -> Path:
         "`lpips` wheel (lpips/weights/v0.1/vgg.pth; take the file, do not install lpips: it pulls torchvision).")
 
 
-def read_lpips_lin(path: PathLike) -> List[torch.Tensor]:
+def read_lpips_lin(path: PathLike) -> list[torch.Tensor]:
     """Read lin0..lin4 from a LPIPS lin file -> five weight vectors [C_k] (64, 128, 256, 512, 512).
 
     Accepts the LPIPS/torchmetrics keys `lin{k}.model.1.weight` and plain `lin{k}.weight`.
@@ -113,7 +114,7 @@ class LPIPS(nn.Module):
         self.eval()
         self.requires_grad_(False)
 
-    def lin_weights(self) -> List[torch.Tensor]:
+    def lin_weights(self) -> list[torch.Tensor]:
         return [getattr(self, f"lin{k}") for k in range(len(TAP_CHANNELS))]
 
     def scale_input(self, x: torch.Tensor) -> torch.Tensor:

@@ -18,8 +18,8 @@ by a conv. Submodule names (`conv_in`, `down.i.block.j`, `mid.block_1`, `up.i.up
 from __future__ import annotations
 
 import torch
-from torch import nn
 import torch.nn.functional as F
+from torch import nn
 
 
 def _group_norm(c: int) -> nn.GroupNorm:

@@ -12,10 +12,11 @@ move by 0.27 against GCBC's 0.64 (docs/policy-measured.md).
 token h_t of every particle before the prior head reads it. It first adds a linear embedding of
 the particle's own state at t (position and transparency, `particle_state`; the backbone's
 tokens carry it poorly: a throwaway regression from h_t and the goal tokens to the action
-reached a validation L1 of 0.905 after 500 steps, 0.780 with the state added). Each block: each token attends to all of the goal's projected tokens (cross-attention), then to the
-other tokens of its frame (self-attention), then passes an MLP; three pre-norm residual
-branches. Their output projections start at zero, so that a trained world model given the
-module (`lpwm policy ground --goal-attention N`) starts from exactly its own latent policy.
+reached a validation L1 of 0.905 after 500 steps, 0.780 with the state added). Each block:
+each token attends to all of the goal's projected tokens (cross-attention), then to the other
+tokens of its frame (self-attention), then passes an MLP; three pre-norm residual branches.
+Their output projections start at zero, so that a trained world model given the module
+(`lpwm policy ground --goal-attention N`) starts from exactly its own latent policy.
 """
 from __future__ import annotations
 

@@ -39,7 +39,7 @@ class LinkSpec:
     groups: int
     eps: float
     resample: str  # "none", "pad01", "pad01_replicate" or "up2"
-    conv: "ConvSpec"
+    conv: ConvSpec
 
 
 @dataclass(frozen=True)

@@ -158,10 +158,10 @@ class TextTokens:
     def shape(self) -> torch.Size:
         return self.embed.shape
 
-    def float(self) -> "TextTokens":
+    def float(self) -> TextTokens:
         return TextTokens(self.embed.float(), self.mask)
 
-    def to(self, *args, **kwargs) -> "TextTokens":
+    def to(self, *args, **kwargs) -> TextTokens:
         embed = self.embed.to(*args, **kwargs)
         mask = None if self.mask is None else self.mask.to(embed.device)
         return TextTokens(embed, mask)

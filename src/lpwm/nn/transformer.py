@@ -206,16 +206,16 @@ class Modulations:
     blocks: list[tuple[torch.Tensor, torch.Tensor]]
     head: torch.Tensor
 
-    def _map(self, fn, *others: "Modulations") -> "Modulations":
-        blocks = [tuple(fn(*ts) for ts in zip(pair, *(o.blocks[i] for o in others)))
+    def _map(self, fn, *others: Modulations) -> Modulations:
+        blocks = [tuple(fn(*ts) for ts in zip(pair, *(o.blocks[i] for o in others), strict=True))
                   for i, pair in enumerate(self.blocks)]
         return Modulations(blocks, fn(self.head, *(o.head for o in others)))  # type: ignore[arg-type]
 
-    def __add__(self, other: "Modulations") -> "Modulations":
+    def __add__(self, other: Modulations) -> Modulations:
         return self._map(torch.add, other)
 
     @staticmethod
-    def cat(parts: list["Modulations"]) -> "Modulations":
+    def cat(parts: list[Modulations]) -> Modulations:
         """Concatenate along the frame axis (dim 1)."""
         return parts[0]._map(lambda *ts: torch.cat(ts, 1), *parts[1:])
 

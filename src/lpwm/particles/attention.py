@@ -14,14 +14,15 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import nn
 import torch.nn.functional as F
+from torch import nn
 
 from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNEncoder
 from lpwm.nn.layers import RMSNorm, mlp2
 from lpwm.nn.tokens import ParticleTokenProjection
 from lpwm.particles.spatial import run_cnn
+
 
 class SelfAttention(nn.Module):
     """Multi-head self-attention without biases (reference names query/key/value/proj)."""

@@ -21,8 +21,13 @@ from torch import nn
 from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNEncoder
 from lpwm.nn.layers import mlp2
-from lpwm.particles.spatial import (extract_glimpses, extract_patches, local_to_global, run_cnn,
-                                   spatial_softmax)
+from lpwm.particles.spatial import (
+    extract_glimpses,
+    extract_patches,
+    local_to_global,
+    run_cnn,
+    spatial_softmax,
+)
 
 
 def _cnn_out_side(side: int, ch_mult: tuple[int, ...]) -> int:

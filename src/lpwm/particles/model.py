@@ -17,8 +17,13 @@ from torch import nn
 
 from lpwm.config import ParticleConfig
 from lpwm.particles.attention import ParticleAttentionEncoder
-from lpwm.particles.encoder import (AppearanceEncoder, AttributeEncoder, BackgroundEncoder,
-                                    KeypointProposals, background_mask)
+from lpwm.particles.encoder import (
+    AppearanceEncoder,
+    AttributeEncoder,
+    BackgroundEncoder,
+    KeypointProposals,
+    background_mask,
+)
 from lpwm.particles.spatial import patch_centers
 from lpwm.types import ParticleState
 from lpwm.utils import sample_gauss
@@ -91,7 +96,7 @@ class ParticleEncoding:
     attr_glimpses: Optional[torch.Tensor] = None
     app_glimpses: Optional[torch.Tensor] = None
 
-    def map(self, fn) -> "ParticleEncoding":
+    def map(self, fn) -> ParticleEncoding:
         return ParticleEncoding(**{f.name: (fn(getattr(self, f.name)) if getattr(self, f.name) is not None
                                             else None) for f in fields(self)})
 

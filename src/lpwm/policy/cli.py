@@ -16,8 +16,13 @@ import json
 import sys
 from pathlib import Path
 
-from lpwm.policy.config import (GCBCTrainConfig, GroundingConfig, MappingTrainConfig,
-                                PairsTrainConfig, PolicyTrainConfig)
+from lpwm.policy.config import (
+    GCBCTrainConfig,
+    GroundingConfig,
+    MappingTrainConfig,
+    PairsTrainConfig,
+    PolicyTrainConfig,
+)
 
 EXAMPLES = """examples:
   lpwm policy train runs/pusher --data data/pusher --out policies/pusher --steps 2000
@@ -337,8 +342,8 @@ def run_eval(args) -> int:
 
 def run_diagnose(args) -> int:
     from lpwm.policy.diagnose import diagnose
-    from lpwm.policy.gcbc import GCBCPolicy
     from lpwm.policy.evaluate import write_report
+    from lpwm.policy.gcbc import GCBCPolicy
     from lpwm.policy.mapping import load_lpwm_policy, load_particle_mapping
     from lpwm.policy.store import read_policy_meta
     from lpwm.utils import resolve_device

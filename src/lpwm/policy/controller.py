@@ -31,10 +31,16 @@ from typing import Optional
 import numpy as np
 import torch
 
-from lpwm.policy.pairs import (check_world_model, encode_states, goal_images_of,
-                                images_of, inverse_latent_actions, particle_changes, particle_state,
-                                view_major)
-
+from lpwm.policy.pairs import (
+    check_world_model,
+    encode_states,
+    goal_images_of,
+    images_of,
+    inverse_latent_actions,
+    particle_changes,
+    particle_state,
+    view_major,
+)
 
 LATENTS = ("inverse", "policy", "particles")  # what the controller maps to actions
 
@@ -59,7 +65,7 @@ class ControllerConfig:
     score: str = "particles"
     feat_weight: float = 0.1
 
-    def validate(self, T: int) -> "ControllerConfig":
+    def validate(self, T: int) -> ControllerConfig:
         if not 1 <= self.history <= T + 1:
             raise ValueError(f"controller history={self.history} must be in [1, T+1={T + 1}]")
         k = self.horizon if self.horizon is not None else max(T + 1 - self.history, 1)

@@ -39,8 +39,13 @@ import torch
 
 from lpwm.policy.controller import LATENTS, rollout_actions
 from lpwm.policy.loop import action_errors, action_loss
-from lpwm.policy.pairs import (check_world_model, encode_states, goal_images_of, images_of,
-                               policy_episodes)
+from lpwm.policy.pairs import (
+    check_world_model,
+    encode_states,
+    goal_images_of,
+    images_of,
+    policy_episodes,
+)
 from lpwm.progress import progress_bar
 
 SOURCES = ("real", "imagined, true latent actions", "imagined, latent policy samples",
@@ -128,17 +133,21 @@ def diagnose(world, mapping, data_dir, split: str = "val", *, particle_mapping=N
             prev = torch.stack([acts[t - 1].expand(k, -1) for t in starts])
             W = len(starts)
 
-            def clips(n_after: int) -> torch.Tensor:  # [W*V, history+n_after, 3, H, W]
+            # helpers of this episode's windows (its frames, starts, goal, W and truth bound)
+            def clips(n_after: int, frames=frames, starts=starts) -> torch.Tensor:
+                # [W*V, history+n_after, 3, H, W]
                 return images_of(np.stack([frames[t - history + 1:t + 1 + n_after] for t in starts]), dev)
 
-            def goals(n: int):
+            def goals(n: int, goal=goal):
                 return None if goal is None else goal.repeat(n, 1, 1, 1)
 
-            def add(name: str, pred: torch.Tensor, n: int = 1) -> None:  # pred [n*W, k, A]
+            def add(name: str, pred: torch.Tensor, n: int = 1, W=W, truth=truth) -> None:
+                # pred [n*W, k, A]
                 err = action_loss(pred.view(n, W, k, -1), truth.expand(n, -1, -1, -1), kind=loss)
                 sums[name] = sums.get(name, 0.0) + float(err) * W
 
-            def add_best(name: str, pred: torch.Tensor, n: int) -> None:  # the best of n per window
+            def add_best(name: str, pred: torch.Tensor, n: int, W=W, truth=truth) -> None:
+                # the best of n per window
                 err = action_errors(pred.view(n, W, k, -1), truth, kind=loss).mean(-1)  # [n, W]
                 sums[name] = sums.get(name, 0.0) + float(err.min(0).values.sum())
 

@@ -21,9 +21,10 @@ A policy has `reset(goal, seed)` (goal uint8 [V, H, W, 3]) and `act(obs) -> acti
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Optional
 
 import numpy as np
 
@@ -165,9 +166,9 @@ def evaluate(policy, env_name: str, episodes: int, seeds: Sequence[int] = (0,),
              tasks: Optional[Sequence[str]] = None, max_steps: Optional[int] = None,
              env_kwargs: Optional[dict] = None, progress: bool = True,
              describe: Optional[dict] = None) -> dict[str, Any]:
-    """Success rates of `policy` (an object, "random", or "expert" for the pusher) on every task of `env_name`:
-    `episodes` episodes per task and seed. Returns the JSON-able report (see `summarize`); `describe` is stored in it as the
-    policy's description."""
+    """Success rates of `policy` (an object, "random", or "expert" for the pusher) on every task
+    of `env_name`: `episodes` episodes per task and seed. Returns the JSON-able report (see
+    `summarize`); `describe` is stored in it as the policy's description."""
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: must be >= 1")
     env_kwargs = dict(env_kwargs or {})

@@ -41,7 +41,7 @@ class GCBCConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "GCBCConfig":
+    def from_dict(cls, d: dict[str, Any]) -> GCBCConfig:
         d = dict(d)
         if "channels" in d:
             d["channels"] = tuple(d["channels"])
@@ -187,7 +187,7 @@ class GCBCPolicy:
         return self.net(x, self.goal)[0].cpu().numpy().astype(np.float32)
 
     @classmethod
-    def load(cls, folder, device="cpu") -> "GCBCPolicy":
+    def load(cls, folder, device="cpu") -> GCBCPolicy:
         meta, weights = load_policy(folder, kind="gcbc", device=device)
         net = GCBCNet(GCBCConfig.from_dict(meta["gcbc"]))
         net.load_state_dict(weights["gcbc"])

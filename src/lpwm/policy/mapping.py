@@ -39,7 +39,6 @@ from lpwm.policy.pairs_cache import cached_pairs
 from lpwm.policy.store import PolicyError, check_new_folder, load_policy, save_policy
 from lpwm.utils import resolve_device
 
-
 # ------------------------------------------------------------------------------------- network
 
 
@@ -67,7 +66,7 @@ class MappingConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "MappingConfig":
+    def from_dict(cls, d: dict[str, Any]) -> MappingConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:

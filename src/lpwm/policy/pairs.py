@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import partial
 from typing import Optional
 
 import numpy as np
@@ -57,7 +58,7 @@ class LatentActionPairs:
                 if getattr(self, f.name) is not None}
 
     @classmethod
-    def from_tensors(cls, tensors: dict[str, torch.Tensor], where: str) -> "LatentActionPairs":
+    def from_tensors(cls, tensors: dict[str, torch.Tensor], where: str) -> LatentActionPairs:
         """The inverse of `tensors`; ValueError naming `where` for names that are no field or
         when z or actions is missing."""
         names = {f.name for f in dataclasses.fields(cls)}
@@ -234,7 +235,7 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
         valid = torch.from_numpy(item["valid"])
         for s in range(0, len(offsets), batch_windows):
             offs = offsets[s:s + batch_windows]
-            win = states.map(lambda v: torch.stack([v[:, o:o + W] for o in offs]).flatten(0, 1))
+            win = states.map(partial(_stack_windows, offsets=offs, length=W))
             g = gp.repeat(len(offs), 1, 1, 1) if gp is not None else None
             # W <= T+1: one causal pass gives both heads (as in `inverse_latent_actions`); the
             # posterior at frame t+1 and the prior at frame t are the latent action of t -> t+1
@@ -268,6 +269,12 @@ def latent_action_pairs(model, data_dir, split: str = "train", window_stride: in
         state=cat(sts, state), h=cat(hs, prior_inputs), z_logvar=cat(lvs, prior_inputs),
         goal_proj=torch.stack(gps) if prior_inputs and gps else None,
         episode=cat(eps, prior_inputs and bool(gps)))
+
+
+def _stack_windows(t: torch.Tensor, offsets: list[int], length: int) -> torch.Tensor:
+    """The windows [o, o + length) of t [V, F, ...] for o in `offsets`: [n*V, length, ...],
+    ordered (window, view)."""
+    return torch.stack([t[:, o:o + length] for o in offsets]).flatten(0, 1)
 
 
 def particle_changes(pos: torch.Tensor, transp: torch.Tensor) -> torch.Tensor:

@@ -6,8 +6,15 @@ from __future__ import annotations
 
 import typing
 
-from lpwm.config import (DataConfig, LossConfig, LpwmConfig, ModelConfig, ParticleConfig,
-                         TrainConfig, WorldConfig)
+from lpwm.config import (
+    DataConfig,
+    LossConfig,
+    LpwmConfig,
+    ModelConfig,
+    ParticleConfig,
+    TrainConfig,
+    WorldConfig,
+)
 
 
 def _tiny() -> LpwmConfig:

@@ -31,8 +31,8 @@ from lpwm.config import LossConfig, ModelConfig
 from lpwm.objective import elbo
 from lpwm.reference.convert import load_reference_weights
 from lpwm.reference.fixtures import ReferenceCase, load_case, read_npz
-from lpwm.safety import get_field, read_json_file
 from lpwm.reference.world_keys import configs_from_model_kwargs
+from lpwm.safety import get_field, read_json_file
 from lpwm.world_model import WorldModel
 
 TOL_ABS = 1e-4

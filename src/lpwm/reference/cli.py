@@ -30,6 +30,7 @@ def _check(args) -> int:
 
 def _convert(args) -> int:
     from safetensors.torch import save_file
+
     from lpwm.reference.convert import load_reference_checkpoint
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):

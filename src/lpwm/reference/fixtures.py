@@ -11,7 +11,6 @@ import torch
 
 from lpwm.safety import read_json_file
 
-
 REFERENCE_DIR_ENV = "LPWM_REFERENCE_DIR"
 
 

@@ -19,9 +19,10 @@ others with the script's defaults, and refuses unknown keys and unsupported valu
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any
 
 from lpwm.config import ConfigError, DataConfig, LossConfig, LpwmConfig, ModelConfig, TrainConfig
 from lpwm.reference.options import configs_from_model_kwargs, refusal

@@ -15,8 +15,9 @@ training scripts' own keys (configs/*.json, hparams.json) are in `lpwm.reference
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Optional
 
 from lpwm.config import ConfigError, ParticleConfig, WorldConfig
 

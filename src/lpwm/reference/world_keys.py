@@ -8,21 +8,23 @@ Leaf names are kept, so the map is mostly a prefix map:
 | `ctx_module.<name>` | `ContextModule.<name>` (same names) |
 | `ctx_module.posterior_decoder.context_head.1.*` | `posterior_head.*` (index 0: identity pool) |
 | `ctx_module.prior_decoder.context_head.1.*` | `prior_head.*` |
-| `ctx_module.{posterior,prior}_decoder.context_head.0.*` | `{posterior,prior}_pool.*` (pooling ablation; no fixture checks the leaf names) |
+| `ctx_module.{posterior,prior}_decoder.context_head.0.*` | `{posterior,prior}_pool.*` (see below) |
 | `dyn_module.particle_projection.bg_features_projection.*` | `tokens.bg_projection.*` |
 | `dyn_module.particle_projection.{particle,bg}_embedding` | `{particle,bg}_embedding` |
 | `dyn_module.particle_projection.*` | `tokens.*` |
 | `dyn_module.particle_transformer.*` | `transformer.*` |
 | `dyn_module.particle_decoder.*` | `heads.*` |
 
-Not mapped (None): the causal-mask buffers `*.attn.mask` (SDPA masks itself) and
+The pool keys belong to the pooling ablation; no fixture checks their leaf names. Not mapped
+(None): the causal-mask buffers `*.attn.mask` (SDPA masks itself) and
 `particles_anchor` (the patch centres, derived from the configuration). The alias copies of the
 context module (`encoder_module.ctx_enc.*`, `dyn_module.context_decoder.*`) and every other
 prefix are not world-model keys (`map_world_key` raises KeyError for them).
 """
 from __future__ import annotations
 
-from typing import Mapping, Optional
+from collections.abc import Mapping
+from typing import Optional
 
 import torch
 

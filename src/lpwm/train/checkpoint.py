@@ -36,9 +36,7 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
-from lpwm.safety import (get_field, load_safetensors, os_error_message, path_inside,
-                         read_json_file)
-
+from lpwm.safety import get_field, load_safetensors, os_error_message, path_inside, read_json_file
 from lpwm.utils import atomic_write_json, fsync_dir
 
 FORMAT = 1
@@ -310,7 +308,7 @@ def read_state(state_path: Path) -> dict[str, Any]:
     return state
 
 
-def resume_fields(ckpt: "Checkpoint") -> tuple[dict[str, Any], int, list, float]:
+def resume_fields(ckpt: Checkpoint) -> tuple[dict[str, Any], int, list, float]:
     """(data position, world size, RNG states, elapsed seconds) of a checkpoint's state.json,
     checked; CheckpointError naming the file and the field otherwise."""
     where = str(ckpt.path / STATE_FILE)

@@ -11,8 +11,9 @@ checkpoint steps, never inside the per-step hot path.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -79,9 +80,10 @@ def setup_distributed(device_spec: str) -> tuple[DistInfo, torch.device]:
 def shutdown_distributed(wait: bool = True) -> None:
     """Leave the process group if this process joined one.
 
-    With wait (a normal end, reached by every process), each first waits at a barrier: a gloo process that tears its group down while a
-    peer is still finishing (rank 0 writing the last checkpoint, say) can make that peer abort
-    at exit ("terminate called without an active exception")."""
+    With wait (a normal end, reached by every process), each first waits at a barrier: a gloo
+    process that tears its group down while a peer is still finishing (rank 0 writing the last
+    checkpoint, say) can make that peer abort at exit ("terminate called without an active
+    exception")."""
     if dist.is_available() and dist.is_initialized():
         if wait and dist.get_world_size() > 1:
             dist.barrier()

@@ -70,7 +70,7 @@ class RunLock:
         self.run, self.created = run, created
         self._lock = FolderLock(run)
 
-    def acquire(self) -> "RunLock":
+    def acquire(self) -> RunLock:
         try:
             self._lock.acquire("run")
         except FolderBusyError as e:

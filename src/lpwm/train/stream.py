@@ -10,7 +10,8 @@ samples handed to the trainer, not in what loader workers prefetched.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import torch
 from torch.utils.data import DataLoader, Dataset
@@ -86,7 +87,7 @@ class BatchStream:
         self._generator.manual_seed(self.seed * 1_000_003 + self.epoch)
         self._it = iter(self.loader)
 
-    def __iter__(self) -> "BatchStream":
+    def __iter__(self) -> BatchStream:
         return self
 
     def __next__(self) -> Any:

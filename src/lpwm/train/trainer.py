@@ -28,9 +28,10 @@ import random
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,8 +42,14 @@ from torch.utils.data.distributed import DistributedSampler
 
 from lpwm.config import ConfigError, LossConfig, LpwmConfig
 from lpwm.train import distributed as dist_utils
-from lpwm.train.checkpoint import (CheckpointError, CheckpointManager, capture_rng,
-                                   load_weights, restore_rng, resume_fields)
+from lpwm.train.checkpoint import (
+    CheckpointError,
+    CheckpointManager,
+    capture_rng,
+    load_weights,
+    restore_rng,
+    resume_fields,
+)
 from lpwm.train.monitor import HealthWatch, RunMonitor, image_grid
 from lpwm.train.rundir import RunDirError, check_run_dir, write_run_dir
 from lpwm.train.stream import BatchStream
@@ -247,7 +254,7 @@ class Trainer:
 
     @classmethod
     def resume(cls, run_dir: str | Path, steps: int | None = None, data: str | None = None,
-               lr: float | None = None, **kwargs: Any) -> "Trainer":
+               lr: float | None = None, **kwargs: Any) -> Trainer:
         """A Trainer that continues RUN from its last checkpoint, exactly where it stopped.
 
         steps: a new total number of optimizer steps; data: a new data.path (the data moved);
@@ -548,7 +555,7 @@ class Trainer:
         """The one device read of a sync step: first non-finite step and stop request, agreed
         by all processes. Raises NonFiniteLossError; returns the agreed stop code."""
         steps = torch.tensor([s for s, _ in self._unchecked], device=self.device)
-        finite = torch.isfinite(torch.stack([l for _, l in self._unchecked]))
+        finite = torch.isfinite(torch.stack([loss for _, loss in self._unchecked]))
         first_bad = torch.where(finite, _NO_STEP, steps).min().clamp(max=self._bad_local)
         flags = torch.stack([-first_bad, torch.tensor(stop, device=self.device)])
         bad_neg, stop = dist_utils.all_reduce_max(flags).tolist()
@@ -640,7 +647,7 @@ class Trainer:
                     sums[k] = sums.get(k, 0.0) + v
         keys = sorted(sums)
         totals = torch.tensor([_as_float(sums[k]) for k in keys], device=self.device)
-        totals = dict(zip(keys, dist_utils.all_reduce_sum(totals).tolist()))
+        totals = dict(zip(keys, dist_utils.all_reduce_sum(totals).tolist(), strict=True))
         count = totals.pop("batches")
         val = {f"val_{k}": v / count for k, v in totals.items()}
         self.monitor.record("val", self.step, val)

@@ -23,8 +23,16 @@ import numpy as np
 import torch
 
 from lpwm.particles.model import gather_particles
-from lpwm.viz.draw import (display_factor, draw_boxes, draw_points, palette, save_png, tile,
-                           to_uint8, upscale)
+from lpwm.viz.draw import (
+    display_factor,
+    draw_boxes,
+    draw_points,
+    palette,
+    save_png,
+    tile,
+    to_uint8,
+    upscale,
+)
 
 ACTIVE = 0.2  # z_t threshold below which a particle counts as off (as the model's logs)
 

@@ -7,7 +7,8 @@ coordinate p maps to the continuous pixel position (p + 1) / 2 * size.
 from __future__ import annotations
 
 import colorsys
-from typing import Optional, Sequence
+from collections.abc import Sequence
+from typing import Optional
 
 import numpy as np
 import torch

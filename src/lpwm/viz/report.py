@@ -27,8 +27,15 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-from lpwm.safety import (OutputError, UnsafeInputError, check_writable, get_field,
-                         os_error_message, read_json_file, read_jsonl)
+from lpwm.safety import (
+    OutputError,
+    UnsafeInputError,
+    check_writable,
+    get_field,
+    os_error_message,
+    read_json_file,
+    read_jsonl,
+)
 from lpwm.utils import atomic_write_bytes
 from lpwm.viz.svg import line_chart
 
@@ -225,7 +232,7 @@ h1{font-size:1.5em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em}
 table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:.25em .6em;text-align:left}
 th{background:#f3f3f3}.charts svg{margin:.3em;border:1px solid #eee}
 figure{display:inline-block;margin:.5em;vertical-align:top}figure img,figure video{max-width:100%;image-rendering:pixelated}
-figcaption{font-size:.8em;color:#555}.note{color:#8a5a00;font-size:.9em}"""
+figcaption{font-size:.8em;color:#555}.note{color:#8a5a00;font-size:.9em}"""  # noqa: E501 (CSS as written into every report)
 
 
 def write_report(run, out: Optional[str | Path] = None, embed_limit: int = EMBED_LIMIT) -> Path:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import html
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
@@ -38,7 +38,7 @@ def line_chart(series: Sequence[tuple], title: str, width: int = 420, height: in
     non-positive ones) are dropped. Returns the <svg> element as a string."""
     clean = []
     for label, xs, ys in series:
-        pts = [(float(x), float(y)) for x, y in zip(xs, ys)
+        pts = [(float(x), float(y)) for x, y in zip(xs, ys, strict=True)
                if math.isfinite(float(y)) and (not log_y or float(y) > 0)]
         if pts:
             clean.append((label, pts))

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import functools
 import importlib
-from typing import Callable
+from collections.abc import Callable
 
 _REGISTRY: dict[str, tuple[str, dict]] = {
     "balls": ("lpwm.data.generators.balls", {}),

@@ -5,7 +5,8 @@ the argument checks those generators share and the per-episode seed they hand to
 """
 from __future__ import annotations
 
-from typing import Callable, Optional, Sequence
+from collections.abc import Callable, Sequence
+from typing import Optional
 
 import numpy as np
 

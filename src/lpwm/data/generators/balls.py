@@ -35,8 +35,13 @@ from typing import Optional
 import numpy as np
 
 from lpwm.data.format import Episode, write_dataset
-from lpwm.data.generators.common import (check_options, episode_rngs, split_counts, visible_masks,
-                                         write_generated)
+from lpwm.data.generators.common import (
+    check_options,
+    episode_rngs,
+    split_counts,
+    visible_masks,
+    write_generated,
+)
 
 DEFAULTS = {
     "n_balls": 3,          # objects per episode (the same in every episode)
@@ -109,7 +114,7 @@ def _collide(pos: np.ndarray, vel: np.ndarray, radii: np.ndarray, mass: np.ndarr
     diff = pos[:, None] - pos[None, :]
     dist = np.sqrt((diff ** 2).sum(-1))
     hit = (dist < radii[:, None] + radii[None, :]) & upper
-    for i, j in zip(*np.nonzero(hit)):
+    for i, j in zip(*np.nonzero(hit), strict=True):
         d = dist[i, j]
         n = diff[i, j] / d if d > 1e-9 else rng.normal(size=2)
         n = n / np.linalg.norm(n)

@@ -1,7 +1,8 @@
 """Shared by generators: split sizes, per-episode seeds, and the write loop with a progress bar."""
 from __future__ import annotations
 
-from typing import Callable, Optional, Sequence
+from collections.abc import Callable, Sequence
+from typing import Optional
 
 import numpy as np
 

@@ -15,7 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from lpwm.data.generators._sim import check_sizes, float_range, int_range, public_options, resolve, run
+from lpwm.data.generators._sim import (
+    check_sizes,
+    float_range,
+    int_range,
+    public_options,
+    resolve,
+    run,
+)
 
 NAME = "obj3d"
 STATE_FIELDS = ["x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "size", "shape", "present"]

@@ -107,7 +107,7 @@ def make_episode(env, oracles: dict, seed: int, frames: int, opts: dict):
     rng = np.random.default_rng(seed)
     attempt_seed = seed
     check = opts["health_check"] and "scene" in env.spec.id
-    for attempt in range(MAX_RETRIES):
+    for attempt in range(MAX_RETRIES):  # noqa: B007 (read after the loop: the attempts made)
         ep = rollout(env, oracles, attempt_seed, frames, opts)
         if not check or scene_is_healthy(ep["states"][:, 0, :3]):
             break

@@ -324,7 +324,8 @@ class WorkerRun:
 
     def _fail(self, message: str) -> PhyreError:
         self.close()
-        err = self.stderr_path.read_text(errors="replace").strip().splitlines()[-15:] if self.stderr_path.exists() else []
+        err = (self.stderr_path.read_text(errors="replace").strip().splitlines()[-15:]
+               if self.stderr_path.exists() else [])
         extra = list(self.other) + err
         more = ("\n  worker output:\n    " + "\n    ".join(extra)) if extra else ""
         return PhyreError(f"{NAME}: worker {self.python}: {message}{more}")

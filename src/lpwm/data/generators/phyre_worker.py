@@ -62,7 +62,7 @@ def import_phyre():
     try:
         import phyre
     except ImportError as e:
-        raise WorkerError("cannot import phyre with {} ({}: {})".format(sys.executable, type(e).__name__, e))
+        raise WorkerError(f"cannot import phyre with {sys.executable} ({type(e).__name__}: {e})") from e
     return phyre
 
 
@@ -105,7 +105,7 @@ def fold_tasks(phyre, eval_setup, fold, cache_dir):
     when one is given: phyre computes a fold in about 10 s, reading it back takes milliseconds."""
     path = None
     if cache_dir:
-        path = os.path.join(cache_dir, "fold_{}_{}_phyre-{}.json".format(eval_setup, fold, phyre_version(phyre)))
+        path = os.path.join(cache_dir, f"fold_{eval_setup}_{fold}_phyre-{phyre_version(phyre)}.json")
         try:
             with open(path) as f:
                 lists = json.load(f)
@@ -117,7 +117,7 @@ def fold_tasks(phyre, eval_setup, fold, cache_dir):
     if path:
         try:
             os.makedirs(cache_dir, exist_ok=True)
-            tmp = "{}.{}.tmp".format(path, os.getpid())
+            tmp = f"{path}.{os.getpid()}.tmp"
             with open(tmp, "w") as f:
                 json.dump([list(x) for x in lists], f)
             os.replace(tmp, path)
@@ -134,8 +134,8 @@ class Resizer:
         try:
             from PIL import Image
         except ImportError as e:
-            raise WorkerError("PIL (pillow) is not importable by {} ({}); install it into that "
-                              "environment: {} -m pip install pillow".format(sys.executable, e, sys.executable))
+            raise WorkerError(f"PIL (pillow) is not importable by {sys.executable} ({e}); install it "
+                              f"into that environment: {sys.executable} -m pip install pillow") from e
         self.image = Image
         self.filter = getattr(Image, "Resampling", Image).BICUBIC
         self.size = int(size)
@@ -235,7 +235,7 @@ def run(spec):
     plan = []
     for split, n in counts:
         if split not in lists:
-            raise WorkerError("unknown split {!r} (expected train, val or test)".format(split))
+            raise WorkerError(f"unknown split {split!r} (expected train, val or test)")
         order = ordered_tasks(lists[split], templates, order_rng)
         if not order:
             raise WorkerError("the {} tasks of {} fold {} ({}) include none of templates {}".format(
@@ -280,12 +280,12 @@ def run(spec):
                 repl = next_task(fallbacks, task)
                 emit("skip", episode=index, task=task, attempts=used, next=repl)
                 if repl is None:
-                    raise WorkerError("no random action solved task {} in {} attempts (max_attempts) and "
-                                      "no other {} task is left (templates, n_tasks)".format(
-                                          task, max_attempts, split))
+                    raise WorkerError(f"no random action solved task {task} in {max_attempts} attempts "
+                                      f"(max_attempts) and no other {split} task is left (templates, "
+                                      "n_tasks)")
                 chosen[slot] = repl
             frames, feats = result
-            name = "ep_{:06d}.npz".format(index)
+            name = f"ep_{index:06d}.npz"
             arrays = {"frames": frames, "task": np.array(task), "action": np.asarray(action, dtype=np.float32),
                       "attempts": np.array(attempts)}
             if feats is not None:
@@ -307,7 +307,7 @@ def main(argv):
             hello(import_phyre())
             return 0
         if len(argv) != 2:
-            raise WorkerError("usage: {} SPEC.json | --check".format(argv[0]))
+            raise WorkerError(f"usage: {argv[0]} SPEC.json | --check")
         with open(argv[1]) as f:
             spec = json.load(f)
         run(spec)
@@ -317,7 +317,7 @@ def main(argv):
         return 1
     except Exception as e:
         traceback.print_exc()
-        emit("error", message="{}: {}".format(type(e).__name__, e))
+        emit("error", message=f"{type(e).__name__}: {e}")
         return 1
 
 

@@ -213,7 +213,7 @@ def simulate(scene: dict, frames: int, image_size: int, opts: dict):
             for _ in range(int(opts["substeps"])):
                 space.step(dt)
         img = background.copy()
-        for k, (body, r, col) in enumerate(zip(bodies, radii, colors)):
+        for k, (body, r, col) in enumerate(zip(bodies, radii, colors, strict=True)):
             x, y = body.position
             vx, vy = body.velocity
             canvas.ball(img, x, y, r, col)

@@ -78,7 +78,7 @@ def make_episode(env, seed: int, frames: int, opts: dict):
 
     rng = np.random.default_rng(seed)
     attempt_seed = seed
-    for attempt in range(MAX_RETRIES):
+    for attempt in range(MAX_RETRIES):  # noqa: B007 (read after the loop: the attempts made)
         ep = rollout(env, attempt_seed, frames, float(opts["noise"]))
         if ep["success"] or opts["keep_failures"]:
             break

@@ -126,7 +126,8 @@ def convert_balls_h5(root, out_dir, image_size=None, overwrite=False, skip_bad=F
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: Balls root folder not found")
-    files = {s: root / f"{n}.hdf5" for s, names in (("train", ("train",)), ("val", ("val", "valid")), ("test", ("test",)))
+    files = {s: root / f"{n}.hdf5"
+             for s, names in (("train", ("train",)), ("val", ("val", "valid")), ("test", ("test",)))
              for n in names if (root / f"{n}.hdf5").is_file()}
     if not files:
         raise DataError(f"{root}: no train.hdf5 / val.hdf5 / test.hdf5")
@@ -141,7 +142,8 @@ def convert_balls_h5(root, out_dir, image_size=None, overwrite=False, skip_bad=F
                 fields = [k for k in BALLS_FIELDS if k in h]
         except OSError as e:
             raise DataError(f"{path}: cannot open HDF5 file ({e})") from None
-        plan[split] = [(f"{split}/{i:06d}", f"{path}[{i}]", (lambda p=path, i=i, fl=tuple(fields): _balls_episode(p, i, fl, image_size)))
+        plan[split] = [(f"{split}/{i:06d}", f"{path}[{i}]",
+                        (lambda p=path, i=i, fl=tuple(fields): _balls_episode(p, i, fl, image_size)))
                        for i in range(n)]
     return run("balls-h5", root, out_dir, plan, rep, overwrite, skip_bad, progress, {"image_size": image_size})
 
@@ -170,7 +172,7 @@ def _balls_episode(path: Path, i: int, fields: tuple, size) -> Episode:
     if cols:
         if len({c.shape[1] for c in cols}) > 1:
             raise DataError(f"{path}: per-object arrays of episode {i} disagree on the object count "
-                            f"({ {k: c.shape[1] for k, c in zip(per_obj, cols)} })")
+                            f"({ {k: c.shape[1] for k, c in zip(per_obj, cols, strict=True)} })")
         states = np.concatenate(cols, -1)
     return Episode(frames=frames, states=states, meta={"name": f"{path.stem}/{i}", "source": str(path),
                                                       "state_fields": names})

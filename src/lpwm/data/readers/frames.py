@@ -18,8 +18,16 @@ from pathlib import Path
 
 from lpwm.data.build import BuildReport
 from lpwm.data.format import DataError, Episode
-from lpwm.data.readers.common import episode_dirs, frame_folder_plan, frames_of, pad_to, require_dir, run, \
-    sorted_files, split_dirs
+from lpwm.data.readers.common import (
+    episode_dirs,
+    frame_folder_plan,
+    frames_of,
+    pad_to,
+    require_dir,
+    run,
+    sorted_files,
+    split_dirs,
+)
 
 
 def _stem_int(p: Path) -> int:

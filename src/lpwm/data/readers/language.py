@@ -25,8 +25,17 @@ import numpy as np
 
 from lpwm.data.build import BuildReport
 from lpwm.data.format import DataError, Episode
-from lpwm.data.readers.common import episode_dirs, frames_of, load_pt, pt_field, require_dir, run, \
-    sorted_files, split_dirs, stack_field
+from lpwm.data.readers.common import (
+    episode_dirs,
+    frames_of,
+    load_pt,
+    pt_field,
+    require_dir,
+    run,
+    sorted_files,
+    split_dirs,
+    stack_field,
+)
 
 
 def _t(p: Path) -> int:
@@ -53,7 +62,8 @@ def _instructed_episode(d: Path, size: int, embedding_key: Optional[str]) -> Epi
                    instruction=text, text_embed=emb, meta={"name": d.name, "source": str(d)})
 
 
-def _convert(kind: str, root, out_dir, image_size, overwrite, skip_bad, progress, embedding, max_episodes) -> BuildReport:
+def _convert(kind: str, root, out_dir, image_size, overwrite, skip_bad, progress, embedding,
+             max_episodes) -> BuildReport:
     root = require_dir(root, kind)
     rep = BuildReport(str(out_dir))
     plan = {}

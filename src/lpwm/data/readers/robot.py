@@ -36,9 +36,19 @@ import numpy as np
 
 from lpwm.data.build import BuildReport
 from lpwm.data.format import DataError, Episode, as_views
+from lpwm.data.readers.common import (
+    cumulative_done,
+    episode_dirs,
+    frames_of,
+    load_pt,
+    pt_field,
+    require_dir,
+    run,
+    sorted_files,
+    split_dirs,
+    stack_field,
+)
 from lpwm.safety import restricted_unpickle
-from lpwm.data.readers.common import cumulative_done, episode_dirs, frames_of, load_pt, pt_field, require_dir, \
-    run, sorted_files, split_dirs, stack_field
 
 PANDA_TASKS = ("1C", "2C", "3C", "3C_rand", "1T", "2T", "3T")
 PANDA_FRAMES = {"1C": 25, "2C": 35, "3C": 50, "1T": 20, "2T": 45, "3T": 50}
@@ -58,7 +68,8 @@ def convert_sketchy(root, out_dir, image_size=128, overwrite=False, skip_bad=Fal
         frames = sorted_files(d, "*.png", _sketchy_key)
         acts = sorted_files(d, "*.pt", _sketchy_key)
         if len(frames) < ep_len:
-            raise DataError(f"{d}: {len(frames)} frames, fewer than ep_len={ep_len} (the reference skips such episodes)")
+            raise DataError(f"{d}: {len(frames)} frames, fewer than ep_len={ep_len} (the reference "
+                            "skips such episodes)")
         if len(acts) < ep_len:
             raise DataError(f"{d}: {len(acts)} action files for {len(frames)} frames")
         return Episode(frames=frames_of(frames[:ep_len], image_size, "none", "bicubic", d),
@@ -181,7 +192,8 @@ def _panda_view(d: Path, limit: int, size: int):
     if len(metas) < len(frames):
         raise DataError(f"{d}: {len(metas)} metadata files for {len(frames)} frames")
     meta = [load_pt(p) for p in metas[: len(frames)]]
-    actions = np.stack([np.asarray(pt_field(m, "action", p), np.float32).reshape(-1) for m, p in zip(meta, metas)])
+    actions = np.stack([np.asarray(pt_field(m, "action", p), np.float32).reshape(-1)
+                        for m, p in zip(meta, metas, strict=True)])
     term = [bool(np.asarray(m.get("is_terminal", False)).reshape(-1)[0]) for m in meta]
     return frames_of(frames, size, "center", "bilinear", d)[:, 0], actions, cumulative_done(term)
 
@@ -212,7 +224,8 @@ def convert_panda(root, out_dir, image_size=128, overwrite=False, skip_bad=False
         for k, d in enumerate(v1):
             split = "train" if k < len(v1) - n_val else "val"
             plan[split].append((f"{task}/{d.name}", str(d),
-                                (lambda d=d, task=task, limit=limit: _panda_episode(d, task, limit, image_size, views, rep))))
+                                (lambda d=d, task=task, limit=limit:
+                                 _panda_episode(d, task, limit, image_size, views, rep))))
     meta = {"image_size": image_size, "ep_len": ep_len, "valid_ratio": valid_ratio, "tasks": present, "views": views}
     return run("panda", root, out_dir, plan, rep, overwrite, skip_bad, progress, meta)
 
