@@ -8,11 +8,12 @@ few pixels, and the IoU of the particles' foreground with the true one).
     .venv/bin/python benchmarks/time_to_quality.py --worlds sprites --recipe reference
 
 Each world: `lpwm data make WORLD --episodes 160 --frames 20 --size S` (kept in --work and
-reused), then `lpwm train --preset tiny|small` with the chosen recipe for --minutes of training
-time, split into --points equal segments (the run is checkpointed and resumed exactly between
-them, and measured after each). Time is training time (the trainer's own clock, without the
-measurements); CPU time is reported beside it for loaded machines. The table is printed and
-every point is written to --out (JSON).
+reused), then `lpwm train --preset tiny|small` (`tiny-reference|small-reference` with
+--recipe reference) for --minutes of training time (or --steps), split into --points equal
+segments (the run is checkpointed and resumed exactly between them, and measured after each).
+Time is training time (the trainer's own clock, without the measurements); CPU time is
+reported beside it for loaded machines. The table is printed and every point is written to
+--out (JSON).
 """
 from __future__ import annotations
 
@@ -30,13 +31,12 @@ WORLDS = {
     "physics2d": ("physics2d", {}),
     "obj3d": ("obj3d", {}),
 }
-PRESETS = {32: "tiny", 64: "small"}
-# the recipes, as --set overrides on top of the preset's own values ("default": none)
+# the recipes: the preset trained at each image size. "default" is lpwm's training recipe
+# (docs/training.md); "reference" is this project at the reference's settings: its
+# architecture choices, initialisation and Adam at 8e-5, no warm-ups (docs/reference.md §7)
 RECIPES = {
-    "default": [],
-    # this project at the reference's training settings: its learning rate, no warm-ups, the
-    # reference's initialisation (reference.md, "Training recipe")
-    "reference": ["train.lr=8e-5", "train.recipe=reference"],
+    "default": {32: "tiny", 64: "small"},
+    "reference": {32: "tiny-reference", 64: "small-reference"},
 }
 
 
@@ -45,8 +45,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--worlds", default=",".join(WORLDS),
                    help=f"comma-separated, from {', '.join(WORLDS)}")
-    p.add_argument("--size", type=int, default=32, choices=sorted(PRESETS))
+    p.add_argument("--size", type=int, default=32, choices=(32, 64))
     p.add_argument("--minutes", type=float, default=10.0, help="training time per world")
+    p.add_argument("--steps", type=int, default=0,
+                   help="train for this many optimizer steps instead of --minutes (for a loaded "
+                        "machine: the table then gives the CPU time those steps took)")
     p.add_argument("--points", type=int, default=4, help="measurements per world")
     p.add_argument("--recipe", default="default", choices=sorted(RECIPES))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -61,8 +64,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     unknown = sorted(set(args.worlds.split(",")) - set(WORLDS))
     if unknown:
         p.error(f"--worlds: unknown {', '.join(unknown)}; choose from {', '.join(WORLDS)}")
-    if args.minutes <= 0 or args.points < 1:
-        p.error("--minutes must be > 0 and --points >= 1")
+    if args.minutes <= 0 or args.points < 1 or args.steps < 0:
+        p.error("--minutes must be > 0, --steps >= 0 and --points >= 1")
+    if args.steps and args.steps < args.points:
+        p.error(f"--steps {args.steps} is fewer than --points {args.points}")
     return args
 
 
@@ -73,7 +78,7 @@ def make_data(world: str, size: int, episodes: int, work: Path) -> Path:
     if (out / "index.json").exists():
         return out
     name, opts = WORLDS[world]
-    generate(name, out, episodes, 20, image_size=size, seed=0, progress=False, **opts)
+    generate(name, out, episodes, 20, image_size=size, seed=0, **opts)
     return out
 
 
@@ -128,8 +133,10 @@ def train_world(world: str, args, work: Path) -> list[dict]:
     data = make_data(world, args.size, args.episodes, work)
     run = work / "runs" / f"{world}{args.size}-{args.recipe}-s{args.seed}"
     seg = args.minutes / args.points
-    cfg = apply_overrides(get_preset(PRESETS[args.size]), RECIPES[args.recipe] + args.set + [
-        f"data.path={data}", "train.steps=10000000", f"train.max_minutes={seg}",
+    budget = ([f"train.steps={args.steps // args.points}", "train.max_minutes=0"] if args.steps
+              else ["train.steps=10000000", f"train.max_minutes={seg}"])
+    cfg = apply_overrides(get_preset(RECIPES[args.recipe][args.size]), args.set + budget + [
+        f"data.path={data}",
         f"train.seed={args.seed}", "train.ckpt_every=1000000", "train.eval_every=0"])
     rows = []
     cpu = 0.0
@@ -138,7 +145,8 @@ def train_world(world: str, args, work: Path) -> list[dict]:
         if k == 0:
             tr = Trainer(cfg, run, overwrite=True, progress=False, tensorboard=False)
         else:
-            tr = Trainer.resume(run, progress=False, tensorboard=False)
+            more = args.steps * (k + 1) // args.points if args.steps else None
+            tr = Trainer.resume(run, steps=more, progress=False, tensorboard=False)
         tr.fit()
         cpu += time.process_time() - c0
         last = CheckpointManager(run / "checkpoints").path("last")
@@ -159,7 +167,7 @@ def _f(v, digits=2, pct=False) -> str:
 
 
 HEADER = ("| world | size | step | train min | CPU min | val ELBO | PSNR (copy) | SSIM (copy) | "
-          "found | fg IoU | met |")
+          "found | active / objects | fg IoU | met |")
 
 
 def met(row: dict) -> bool:
@@ -172,7 +180,7 @@ def format_row(r: dict) -> str:
     return (f"| {r['world']} | {r['size']} | {r['step']} | {r['train_min']:.1f} | "
             f"{r['cpu_min']:.1f} | {r['val_elbo']:.2f} | {_f(r['psnr'])} ({_f(r['copy_psnr'])}) | "
             f"{_f(r['ssim'], 3)} ({_f(r['copy_ssim'], 3)}) | {_f(r['found'], pct=True)} | "
-            f"{_f(r['fg_iou'])} | {'yes' if met(r) else 'no'} |")
+            f"{_f(r['active'], 1)} / {_f(r['objects'], 1)} | {_f(r['fg_iou'])} | {'yes' if met(r) else 'no'} |")
 
 
 def main(argv=None) -> int:

@@ -35,8 +35,8 @@ Data (`--generator`):
   deterministically; goal = last frame. Made with 400 episodes of 24 frames at 32x32 when
   `--data` is absent. Variants: none, actions, goal.
 
-Model (`--model`): `check` (this script's small LPWM, the pusher default) or `tiny` (the `tiny`
-preset's particles and world sizes, the balls-action default).
+Model (`--model`): `check` (this script's small LPWM, the pusher default) or `tiny-v1`
+(that preset's particles and world sizes, the balls-action default).
 
     python scripts/conditioning_check.py --out runs/conditioning_check.json
     python scripts/conditioning_check.py --variants none,actions --steps 300
@@ -82,7 +82,7 @@ NEEDS = {"none": (), "actions": ("actions",), "language": ("instruction",), "goa
          "views2": ("actions",)}
 GENERATORS = {
     "pusher": dict(data=Path("runs/data/pusher32"), episodes=60, model="check"),
-    "balls-action": dict(data=Path("runs/data/balls-action32"), episodes=400, model="tiny"),
+    "balls-action": dict(data=Path("runs/data/balls-action32"), episodes=400, model="tiny-v1"),
 }
 
 
@@ -90,14 +90,14 @@ def model_config(views: int = 1, kind: str = "check", **world) -> ModelConfig:
     """The model of `kind` at 32x32 with conditioning options `world` (WorldConfig fields).
 
     check: M = 16 particles, L = 8 rendered, D = 64, T = 4 (this script's original model).
-    tiny: the `tiny` preset's model (M = 16, L = 6, D = 64, T = 4, deeper glimpse CNN).
+    tiny-v1: that preset's model (M = 16, L = 6, D = 64, T = 4, deeper glimpse CNN).
     """
-    if kind == "tiny":
-        m = get_preset("tiny").model
+    if kind == "tiny-v1":
+        m = get_preset("tiny-v1").model
         return replace(m, particles=replace(m.particles, n_views=views),
                        world=replace(m.world, language_max_len=16, **world))
     if kind != "check":
-        raise ValueError(f"--model {kind!r}: choose 'check' or 'tiny'")
+        raise ValueError(f"--model {kind!r}: choose 'check' or 'tiny-v1'")
     p = ParticleConfig(image_size=32, patch_size=8, n_particles=16, n_render=8, feat_dim=4,
                        bg_feat_dim=4, obj_ch_mult_prior=(1, 2), obj_ch_mult=(1, 2),
                        obj_base_ch=16, obj_final_cnn_ch=16, bg_ch_mult=(1, 1, 2), bg_base_ch=16,
@@ -439,8 +439,8 @@ def main(argv=None) -> int:
                     help="which generated data (module docstring)")
     ap.add_argument("--data", type=Path, help="dataset folder (made if absent; default "
                     + ", ".join(f"{k}: {v['data']}" for k, v in GENERATORS.items()) + ")")
-    ap.add_argument("--model", choices=["check", "tiny"],
-                    help="model sizes (default: check for pusher, tiny for balls-action)")
+    ap.add_argument("--model", choices=["check", "tiny-v1"],
+                    help="model sizes (default: check for pusher, tiny-v1 for balls-action)")
     ap.add_argument("--variants", default=None,
                     help=f"subset of {list(VARIANTS)} (default: all the data supports)")
     ap.add_argument("--steps", type=int, default=300)

@@ -26,7 +26,7 @@ MICRO = ["model.particles.image_size=16", "model.particles.patch_size=4",
 def micro_world(goal: bool = True, extra=()):
     """A tiny untrained LPWM for 16x16 single-view frames (T = 3, M = 16, d_c = 7)."""
     torch.manual_seed(0)
-    cfg = apply_overrides(get_preset("tiny"), MICRO + [f"model.world.goal_condition={str(goal).lower()}",
+    cfg = apply_overrides(get_preset("tiny-v1"), MICRO + [f"model.world.goal_condition={str(goal).lower()}",
                                                        *extra])
     return build_model(cfg.model).eval(), cfg
 

@@ -66,7 +66,7 @@ def one_agent_clips(check, tmp_path_factory):
 def trained(check, variant: str):
     from safetensors.torch import load_file
 
-    model, _ = check.build_variant(variant, "tiny")
+    model, _ = check.build_variant(variant, "tiny-v1")
     weights = load_file(str(ASSET / f"{variant}.safetensors"))
     model.load_state_dict({k: v.float() for k, v in weights.items()}, strict=True)
     return model.eval()

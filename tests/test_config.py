@@ -7,7 +7,8 @@ from lpwm.presets import get_preset
 
 
 def test_presets_round_trip_json():
-    for name in ("tiny", "tiny-dlp", "small", "small-dlp", "bench-small"):
+    for name in ("tiny", "tiny-dlp", "tiny-reference", "small", "small-dlp", "small-reference",
+                 "bench-small"):
         cfg = get_preset(name)
         again = LpwmConfig.from_dict(json.loads(cfg.to_json()))
         assert again == cfg
@@ -27,6 +28,21 @@ def test_bad_type_and_value_rejected():
         LpwmConfig.from_dict(d)
     with pytest.raises(ConfigError, match="patch_size"):
         apply_overrides(get_preset("tiny"), ["model.particles.patch_size=7"])
+
+
+@pytest.mark.parametrize("sets, match", [
+    (["model.particles.obj_res_from_fc=16"], r"obj_res_from_fc=16 must be the glimpse side .*8 px"),
+    (["model.particles.obj_res_from_fc=3"], r"obj_res_from_fc=3 must be"),
+    (["model.particles.bg_res_from_fc=64"], r"bg_res_from_fc=64 must be image_size=32 divided"),
+])
+def test_decoder_sizes_that_cannot_be_built_are_named(sets, match):
+    """The glimpse and background decoders upsample from *_res_from_fc by powers of 2 (tiny:
+    8-px glimpses from 8x8, the 32x32 background from 16x16)."""
+    with pytest.raises(ConfigError, match=match):
+        apply_overrides(get_preset("tiny"), sets)
+    for name in ("tiny", "small", "bench-small", "tiny-reference"):  # the presets are buildable
+        cfg = get_preset(name).model.particles
+        assert cfg.obj_res_from_fc <= cfg.glimpse_size and cfg.bg_res_from_fc <= cfg.image_size
 
 
 def test_overrides_apply():

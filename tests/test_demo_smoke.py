@@ -79,7 +79,7 @@ def test_busy_machine_trains_with_fewer_threads(monkeypatch):
 
 
 def test_default_demo_fine_tunes_the_shipped_weights(tmp_path):
-    """The default plan starts from lpwm/assets/demo-tiny, which fits the tiny preset exactly
+    """The default plan starts from lpwm/assets/demo-tiny, which fits the tiny-v1 preset exactly
     and is a trained model (its weights are not the random initialisation)."""
     from safetensors.torch import load_file
 
@@ -91,7 +91,7 @@ def test_default_demo_fine_tunes_the_shipped_weights(tmp_path):
     assert cfg.train.init_from == str(pretrained_weights()) and cfg.train.lr == FINETUNE_LR
     state = load_file(cfg.train.init_from)
     torch.manual_seed(cfg.train.seed)
-    model = build_model(get_preset("tiny").model)
+    model = build_model(get_preset("tiny-v1").model)
     own = {k: v.clone() for k, v in model.state_dict().items()}  # the random initialisation
     assert set(state) == set(own) and all(state[k].shape == own[k].shape for k in own)
     model.load_state_dict(state)  # strict

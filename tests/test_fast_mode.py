@@ -86,7 +86,7 @@ def test_fast_training_step_has_finite_float32_grads():
     from lpwm.models import build_model
     from lpwm.presets import get_preset
     from lpwm.types import Batch
-    cfg = get_preset("tiny")
+    cfg = get_preset("tiny-v1")
     cfg.model.particles.image_size = 32
     cfg.model.particles.n_particles = 16
     cfg.model.particles.n_render = 4
@@ -110,7 +110,7 @@ def test_cnn_recompute_gives_identical_gradients():
     from lpwm.particles.spatial import set_cnn_recompute
     from lpwm.presets import get_preset
     from lpwm.types import Batch
-    cfg = get_preset("tiny")
+    cfg = get_preset("tiny-v1")
     s, t = cfg.model.particles.image_size, cfg.model.world.horizon
     torch.manual_seed(0)
     model = build_model(cfg.model).train()

@@ -125,7 +125,7 @@ def test_train_refuses_a_dataset_that_data_info_rejects(data, tmp_path, capsys):
     path = _replace_episode(data, "train", 2, frames=frames.astype(np.float32) / 255)
     sets = ["model.particles.image_size=16", "model.particles.n_particles=4",
             "model.particles.n_render=4", "model.world.horizon=2", "train.device=cpu"]
-    rc, text = _cli(["train", "--preset", "tiny", "--data", str(data), "--out",
+    rc, text = _cli(["train", "--preset", "tiny-v1", "--data", str(data), "--out",
                      str(tmp_path / "run"), "--no-progress"]
                     + [a for s in sets for a in ("--set", s)], capsys)
     line = _one_error(text)

@@ -53,7 +53,7 @@ def test_overwrite_refuses_a_folder_that_is_not_a_run(tmp_path, capsys):
     (project / "src").mkdir(parents=True)
     (project / "config.json").write_text("{}")  # a config.json, but not a run's
     (project / "src" / "main.py").write_text("print('mine')")
-    rc, text = _cli(["--preset", "tiny", "--data", str(data), "--out", str(project),
+    rc, text = _cli(["--preset", "tiny-v1", "--data", str(data), "--out", str(project),
                      "--overwrite"], capsys)
     assert rc == 2 and "does not look like an lpwm run" in text and "run.json" in text
     assert (project / "src" / "main.py").read_text() == "print('mine')"
@@ -231,7 +231,7 @@ def test_a_huge_learning_rate_stops_before_the_backward_that_would_crash(tmp_pat
     sets = ["model.particles.image_size=16", "model.particles.n_particles=4",
             "model.particles.n_render=4", "model.world.horizon=2", "data.batch_size=2",
             "train.device=cpu", "train.eval_every=0", "train.log_every=5", "train.lr=1e8"]
-    argv = ["train", "--preset", "tiny", "--data", str(data), "--out", str(tmp_path / "run"),
+    argv = ["train", "--preset", "tiny-v1", "--data", str(data), "--out", str(tmp_path / "run"),
             "--steps", "5", "--no-progress"] + [a for s in sets for a in ("--set", s)]
     proc = subprocess.run([sys.executable, "-c", _CRASH_SCRIPT, *argv], env=_env(),
                           capture_output=True, text=True, timeout=120)
@@ -289,7 +289,7 @@ def test_a_full_disk_during_a_checkpoint_stops_in_one_line(tmp_path, monkeypatch
     sets = ["model.particles.image_size=16", "model.particles.n_particles=4",
             "model.particles.n_render=4", "model.world.horizon=2", "data.batch_size=2",
             "train.device=cpu", "train.eval_every=0", "train.ckpt_every=2"]
-    rc, text = _cli(["--preset", "tiny", "--data", str(data), "--out", str(run), "--steps", "6",
+    rc, text = _cli(["--preset", "tiny-v1", "--data", str(data), "--out", str(run), "--steps", "6",
                      "--no-progress"] + [a for s in sets for a in ("--set", s)], capsys)
     errors = [line for line in text.splitlines() if "error" in line]
     assert rc == 2 and len(errors) == 1 and "Traceback" not in text

@@ -10,7 +10,7 @@ from lpwm.types import ParticleState
 
 
 def _model(**world):
-    cfg = get_preset("tiny").model
+    cfg = get_preset("tiny-v1").model
     cfg.particles.image_size = 32
     cfg.particles.patch_size = 8
     cfg.particles.n_particles = 16

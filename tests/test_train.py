@@ -324,7 +324,7 @@ def test_cli_train_then_resume_on_a_real_dataset(tmp_path, capsys):
     sets = ["model.particles.image_size=16", "model.particles.n_particles=4",
             "model.particles.n_render=4", "model.world.horizon=2", "data.batch_size=2",
             "train.device=cpu", "train.ckpt_every=2", "train.eval_every=2", "train.log_every=1"]
-    argv = ["--preset", "tiny", "--data", str(data), "--out", str(run), "--steps", "4",
+    argv = ["--preset", "tiny-v1", "--data", str(data), "--out", str(run), "--steps", "4",
             "--no-progress"] + [a for s in sets for a in ("--set", s)]
     rc, text = _cli(argv, capsys)
     assert rc == 0, text
@@ -487,6 +487,36 @@ def test_static_loss_has_no_dynamics_or_context_terms():
     loss.backward()
     assert all(p.grad is None or not p.grad.any() for p in model.dynamics.parameters())
     assert any(p.grad is not None and p.grad.any() for p in model.decoder.parameters())
+
+
+def test_static_dynamics_learn_on_detached_posteriors():
+    """loss.dyn_detached (train.static_dynamics): the static terms are those of n_s = T + 1
+    exactly, the dynamics and context KLs run on every transition, and their gradient reaches
+    the dynamics and context modules but not the particle encoder."""
+    from dataclasses import replace
+
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
+    from lpwm.types import Batch
+
+    torch.manual_seed(0)
+    cfg = get_preset("tiny")
+    model = build_model(cfg.model)
+    frames = torch.randint(0, 255, (2, cfg.model.world.horizon + 1, 1, 32, 32, 3), dtype=torch.uint8)
+    static = replace(cfg.loss, n_static_frames=cfg.model.world.horizon + 1)
+    both = replace(static, dyn_detached=True)
+    torch.manual_seed(1)
+    loss_s, logs_s = model.compute_loss(Batch(frames=frames), static)
+    torch.manual_seed(1)
+    loss_b, logs_b = model.compute_loss(Batch(frames=frames), both)
+    for k in ("kl", "loss_rec", "loss_obj_reg"):
+        assert float(logs_s[k]) == float(logs_b[k]), k
+    assert logs_b["kl_dyn"] > 0 and logs_b["loss_kl_context"] > 0
+    # only the dynamics and context part of the loss, through its gradient
+    model.zero_grad()
+    (loss_b - loss_s).backward()
+    assert any(p.grad is not None and p.grad.any() for p in model.dynamics.parameters())
+    assert all(p.grad is None or not p.grad.any() for p in model.encoder.parameters())
 
 
 def test_ctx_kl_scale_weights_only_the_context_kl():

@@ -23,6 +23,17 @@ class ConfigError(ValueError):
     """A configuration key or value is invalid. The message names the dotted key."""
 
 
+def _decoder_levels(prefix: str, kind: str, res: int, side: int, what: str) -> None:
+    """A CNN decoder from res x res up to side x side: side = res * 2^n, n >= 0 (it upsamples
+    n times, with the first n + 1 levels of *_ch_mult)."""
+    n_up = 0
+    while 0 < res << n_up < side:
+        n_up += 1
+    if res <= 0 or res << n_up != side:
+        raise ConfigError(f"{prefix}.{kind}_res_from_fc={res} must be {what} divided by a "
+                          "power of 2 (1, 2, 4, ...)")
+
+
 @dataclass
 class ParticleConfig:
     """DLPv3 particles (paper Sec. 3 and Appendix "Encoder"/"Decoder"; docs/reference.md §2).
@@ -100,6 +111,10 @@ class ParticleConfig:
         _choice(self, prefix, "init", ["reference", "torch"])
         if self.num_res_blocks < 1:
             raise ConfigError(f"{prefix}.num_res_blocks={self.num_res_blocks} must be >= 1")
+        _decoder_levels(prefix, "obj", self.obj_res_from_fc, self.glimpse_size,
+                        f"the glimpse side (anchor_s * image_size = {self.glimpse_size} px)")
+        _decoder_levels(prefix, "bg", self.bg_res_from_fc, self.image_size,
+                        f"image_size={self.image_size}")
 
     def cnn_blocks(self) -> dict:
         """Keyword arguments of `lpwm.nn.cnn.CNNEncoder` / `CNNDecoder` for the block options."""
@@ -209,6 +224,10 @@ class LossConfig:
     # values let the latent actions carry more information (not in the paper or the reference)
     ctx_kl_scale: float = 1.0
     n_static_frames: int = 1
+    # True (set by the trainer during train.static_dynamics): the dynamics and context losses
+    # also run on frames 1..T, on detached particles (their inputs and the posteriors they are
+    # compared with), so they learn without moving the particle encoder (not in the reference)
+    dyn_detached: bool = False
     # "reference": (sum_m z_t)^2 ; "paper": sum_m z_t^2
     obj_reg: str = "reference"
     # The correct behaviour (mask padded frames) is on; False reproduces the reference's runs.
@@ -274,6 +293,10 @@ class TrainConfig:
     # (loss.n_static_frames = T + 1): the particles, background and appearance learn as in
     # single-image DLP before the dynamics and context losses start; 0 = off
     static_steps: int = 0
+    # during the static stage, the dynamics and context modules learn too (loss.dyn_detached:
+    # their KL terms on every transition, with the particle posteriors detached), so that the
+    # dynamic ELBO does not start from an untrained prior
+    static_dynamics: bool = False
 
     def validate(self, prefix: str) -> None:
         _positive(self, prefix, ["steps", "grad_accum", "log_every", "ckpt_every"])

@@ -2,11 +2,12 @@
 
 1. DIR/data: the built-in stochastic bouncing-balls dataset (`balls-stochastic`, at the preset's
    image size), reused when a previous demo made the same one;
-2. DIR/run: the `tiny` preset trained on the CPU by `lpwm.train.trainer.Trainer` for a bounded
-   time (`train.max_minutes`; the run folder of a previous demo is replaced). By default it
-   starts from the weights that ship with the package (`lpwm/assets/demo-tiny`, made by the
-   project's own `lpwm train` command on this very dataset, see its README) and fine-tunes them
-   for DEMO_MINUTES; `--from-scratch` trains from random weights instead (SCRATCH_MINUTES);
+2. DIR/run: a model trained on the CPU by `lpwm.train.trainer.Trainer` for a bounded time
+   (`train.max_minutes`; the run folder of a previous demo is replaced). By default it starts
+   from the weights that ship with the package (`lpwm/assets/demo-tiny`, the `tiny-v1`
+   architecture, made by the project's own `lpwm train` command on this very dataset, see its
+   README) and fine-tunes them for DEMO_MINUTES; `--from-scratch` trains the `tiny` preset
+   from random weights instead (SCRATCH_MINUTES);
 3. DIR/run/eval.json: the evaluation protocol (latent-action-conditioned prediction, PSNR/SSIM
    over the predicted frames) beside the copy-last-frame baseline;
 4. DIR/run/viz/decomposition.png, DIR/run/videos/rollout.{gif,mp4} and DIR/run/report.html.
@@ -33,9 +34,10 @@ GENERATOR = "balls-stochastic"
 COND, PRED = 4, 8  # evaluation: 4 conditioning frames (T = 4 allows up to 5), 8 predicted
 DEMO_MINUTES = 3.0  # fine-tuning the shipped weights
 SCRATCH_MINUTES = 13.0  # --from-scratch
-PRETRAINED = "demo-tiny"  # lpwm/assets/<name>/model.safetensors: the tiny preset's weights
-FINETUNE_LR = 2e-4  # the tiny preset trains at 1e-3; a fresh Adam at that rate would first
-# undo part of what the shipped weights learned
+PRETRAINED = "demo-tiny"  # lpwm/assets/<name>/model.safetensors: weights of PRETRAINED_PRESET
+PRETRAINED_PRESET = "tiny-v1"  # the architecture of the shipped weights
+FINETUNE_LR = 2e-4  # the weights were trained at 1e-3; a fresh Adam at that rate would first
+# undo part of what they learned
 
 
 def pretrained_weights(name: str = PRETRAINED) -> Path:
@@ -77,9 +79,9 @@ class DemoResult:
 
 
 def micro_config() -> LpwmConfig:
-    """A very small LPWM (about 0.25M parameters) on 32x32 frames, for smoke tests: the `tiny`
-    preset with M = 16 proposals (8-pixel patches), L = 4 rendered, 8-channel CNNs, D = 32."""
-    cfg = get_preset("tiny")
+    """A very small LPWM (about 0.25M parameters) on 32x32 frames, for smoke tests: the
+    `tiny-v1` preset with M = 16 proposals (8-pixel patches), L = 4 rendered, 8-channel CNNs, D = 32."""
+    cfg = get_preset("tiny-v1")
     p, w = cfg.model.particles, cfg.model.world
     p.image_size, p.patch_size, p.n_particles, p.n_render, p.bg_res_from_fc = 32, 8, 16, 4, 4
     p.obj_base_ch = p.obj_final_cnn_ch = p.bg_base_ch = p.bg_final_cnn_ch = 8
@@ -92,7 +94,10 @@ def micro_config() -> LpwmConfig:
 def demo_config(plan: DemoPlan, data: Path) -> LpwmConfig:
     """The training config of the demo: the plan's preset (`micro_config` with --quick),
     time-limited."""
-    cfg = micro_config() if plan.quick else get_preset(plan.preset)
+    if plan.quick:
+        cfg = micro_config()
+    else:
+        cfg = get_preset(PRETRAINED_PRESET if uses_pretrained(plan) else plan.preset)
     cfg.data.path = str(data)
     cfg.train.steps = plan.steps
     cfg.train.max_minutes = plan.minutes
@@ -107,8 +112,10 @@ def demo_config(plan: DemoPlan, data: Path) -> LpwmConfig:
 
 
 def uses_pretrained(plan: DemoPlan) -> bool:
-    """Whether the plan fine-tunes the shipped weights (made for the tiny preset only)."""
-    return plan.pretrained and not plan.quick and plan.preset == "tiny"
+    """Whether the plan fine-tunes the shipped weights: the default plan, whose preset "tiny"
+    then trains with the architecture of the weights (PRETRAINED_PRESET); --from-scratch
+    trains "tiny" itself."""
+    return plan.pretrained and not plan.quick and plan.preset in ("tiny", PRETRAINED_PRESET)
 
 
 def choose_threads(log: Callable[[str], None]) -> int:
@@ -192,7 +199,7 @@ def run_demo(out, plan: Optional[DemoPlan] = None, progress: bool = True,
     t = time.monotonic()
     what = "a micro model" if plan.quick else f"the {plan.preset} preset"
     if uses_pretrained(plan):
-        what = f"the {plan.preset} preset from its shipped weights ({PRETRAINED})"
+        what = f"the {PRETRAINED_PRESET} preset from its shipped weights ({PRETRAINED})"
     log(f"[2/5] training {what} for at most {plan.minutes:g} min / {plan.steps} steps in {run}")
     if cfg.train.device in ("auto", "cpu") and not torch.cuda.is_available():
         choose_threads(log)

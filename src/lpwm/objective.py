@@ -9,6 +9,7 @@ times 1/(T+1).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from typing import Optional
@@ -69,6 +70,13 @@ def reconstruction_error(x: torch.Tensor, rec: torch.Tensor, cfg: LossConfig,
         px, pr = ((x + 1) / 2, (rec + 1) / 2) if signed else (x, rec)
         sse = sse + 0.1 * c * h * w * perceptual(px.flatten(0, 1), pr.flatten(0, 1)).reshape(b, f)
     return sse
+
+
+def _detached(record):
+    """A copy of a dataclass of tensors with every tensor field detached."""
+    return dataclasses.replace(record, **{
+        f.name: getattr(record, f.name).detach() for f in dataclasses.fields(record)
+        if isinstance(getattr(record, f.name), torch.Tensor)})
 
 
 def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bool = False,
@@ -136,11 +144,17 @@ def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bo
 
     logs: dict[str, torch.Tensor] = {}
     kl_dyn = kl_ctx = x.new_zeros(())
-    if dynamic and n_s < f:
+    # with cfg.dyn_detached (the static stage of training) the dynamics and context learn on
+    # frames 1..T against detached posteriors while the static ELBO holds for every frame
+    detach = dynamic and cfg.dyn_detached and f > 1
+    if dynamic and (n_s < f or detach):
         d, ctx = out.dyn, out.ctx
-        sl = slice(n_s, f)  # posterior frames n_s..T against dyn index n_s-1..T-1
-        dl = slice(n_s - 1, f - 1)
-        wt = w[:, sl]
+        n_d = 1 if detach else n_s
+        sl = slice(n_d, f)  # posterior frames n_d..T against dyn index n_d-1..T-1
+        dl = slice(n_d - 1, f - 1)
+        if detach:
+            enc = _detached(enc)
+        wt = enc.z_transp[:, sl]
 
         def dyn_sum(t: torch.Tensor) -> torch.Tensor:  # [B, T', ...] -> scalar / B
             s = per_frame(t)

@@ -122,9 +122,10 @@ class WorldModel(nn.Module):
 
     def forward(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None,
                 lang: Optional[torch.Tensor] = None, goal: Optional[torch.Tensor] = None,
-                deterministic: bool = False) -> WorldOutput:
+                deterministic: bool = False, detach_dynamics: bool = False) -> WorldOutput:
         """x [B, F, C, H, W] (views folded into B, view inner); actions [B, F, A];
-        lang [B, K, E]; goal [B, C, H, W]."""
+        lang [B, K, E]; goal [B, C, H, W]. detach_dynamics: the context and dynamics modules
+        read detached particles (no gradient from them into the particle encoder)."""
         post = self.encode(x, deterministic)
         state = post.state
         rend = self.decode_selected(state, post.render_idx)
@@ -132,6 +133,9 @@ class WorldModel(nn.Module):
             ch = chamfer(post.anchor.flatten(0, 1), post.kp.flatten(0, 1)).reshape(x.shape[:2])
             return WorldOutput(post=post, rec=rend.rec, render=rend, chamfer_kp=ch)
         goal_proj = self.goal_projection(goal) if goal is not None else None
+        if detach_dynamics:
+            state = state.detach()
+            goal_proj = goal_proj.detach() if goal_proj is not None else None
         ctx = self.context(state, actions=actions, lang=lang, goal_proj=goal_proj)
         z_ctx = sample_gauss(ctx.post_mu, ctx.post_logvar, deterministic)
         dyn = self.dynamics(state[:, :-1], z_ctx[:, 1:])
@@ -156,7 +160,8 @@ class WorldModel(nn.Module):
             valid = valid.repeat_interleave(v, 0)
         out = self(x, actions=actions if self.cfg.world.action_dim else None,
                    lang=lang if self.cfg.world.language_dim else None,
-                   goal=goal if self.cfg.world.goal_condition else None, deterministic=deterministic)
+                   goal=goal if self.cfg.world.goal_condition else None, deterministic=deterministic,
+                   detach_dynamics=loss_cfg.dyn_detached)
         loss, logs = elbo(out, x, self.cfg.particles, loss_cfg, warmup=warmup, valid=valid,
                           perceptual=self.perceptual(loss_cfg))
         with torch.no_grad():

@@ -18,9 +18,40 @@ from lpwm.config import (
 
 
 def _tiny() -> LpwmConfig:
-    """Trains on a 2-core CPU in minutes: 32x32 frames, M=16 patch particles (8x8 patches),
-    L=6 rendered, 8-px glimpses, D=64, T=4 (clips of 5 frames). Pair it with
-    `lpwm data make balls-stochastic --size 32`."""
+    """Trains on a 2-core CPU in minutes (docs/training.md, "The default recipe"): 32x32 frames,
+    M = 64 proposals (4x4 patches) of which the L = 8 most certain are rendered, 8-px glimpses,
+    shallow glimpse and background decoders (one upsampling level each, 16-d background
+    latent), D = 64, T = 4 (clips of 5 frames); trained with a static stage of 350 steps, a
+    transparency warm-up of 100 and PyTorch's default initialisation. Pair it with
+    `lpwm data make sprites --size 32` or any other 32x32 data."""
+    p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=8, anchor_s=0.25,
+                       feat_dim=4, bg_feat_dim=16, obj_res_from_fc=8, obj_base_ch=16,
+                       obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16, bg_res_from_fc=16,
+                       mlp_hidden_dim=128, obj_ch_mult=(1, 2), obj_ch_mult_prior=(1,),
+                       bg_ch_mult=(1, 2), init="torch")
+    w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2)
+    return LpwmConfig(model=ModelConfig(particles=p, world=w),
+                      loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08),
+                      data=DataConfig(batch_size=8),
+                      train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200,
+                                        static_steps=350, transparency_warmup=100))
+
+
+def _tiny_v1() -> LpwmConfig:
+    """The tiny preset of lpwm before its default recipe: the architecture of
+    "tiny-reference" trained at Adam 1e-3 with the reference's initialisation and no warm-ups
+    or static stage. The shipped demo weights, the test models and the measured commands of
+    docs/policy.md and docs/conditioning.md use it."""
+    cfg = _tiny_reference()
+    cfg.train.lr = 1e-3
+    return cfg
+
+
+def _tiny_reference() -> LpwmConfig:
+    """The tiny sizes with the reference's architecture choices and training recipe: M = 16
+    proposals (8x8 patches), L = 6 rendered, the deep plain GroupNorm CNNs of the paper's configs
+    (background widths (1, 1, 2, 2), glimpse decoder from 4x4), 4-d latents, the reference's initialisation, Adam at
+    8e-5, no warm-ups or static stage (docs/reference.md, "Training recipe")."""
     p = ParticleConfig(image_size=32, patch_size=8, n_particles=16, n_render=6, anchor_s=0.25,
                        feat_dim=4, bg_feat_dim=4, obj_res_from_fc=4, obj_base_ch=16,
                        obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16, mlp_hidden_dim=64,
@@ -29,7 +60,7 @@ def _tiny() -> LpwmConfig:
     return LpwmConfig(model=ModelConfig(particles=p, world=w),
                       loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08),
                       data=DataConfig(batch_size=8),
-                      train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200))
+                      train=TrainConfig(steps=2000, lr=8e-5, log_every=10, ckpt_every=200))
 
 
 def _single_image(cfg: LpwmConfig) -> LpwmConfig:
@@ -43,16 +74,32 @@ def _tiny_dlp() -> LpwmConfig:
     return _single_image(_tiny())
 
 
-def _small() -> LpwmConfig:
-    """64x64 frames, M=64 patch particles, L=12 rendered, D=128: a laptop-CPU hour or a GPU."""
-    cfg = _tiny()
+def _small_sizes(cfg: LpwmConfig) -> LpwmConfig:
+    """A tiny preset grown to 64x64 frames: M = 64 proposals (8x8 patches), L = 12 rendered,
+    16-px glimpses, D = 128 with two context layers, Adam at 3e-4."""
     p = cfg.model.particles
     p.image_size, p.patch_size, p.n_particles, p.n_render = 64, 8, 64, 12
     p.mlp_hidden_dim = 128
     cfg.model.world.dim, cfg.model.world.ctx_heads, cfg.model.world.dyn_heads = 128, 4, 4
     cfg.model.world.ctx_layers = 2
-    cfg.train.lr = 3e-4
     return cfg
+
+
+def _small() -> LpwmConfig:
+    """64x64 frames with the default recipe of "tiny" (docs/training.md): M = 64 proposals
+    (8x8 patches), L = 12 rendered, 16-px glimpses decoded from 8x8, the background decoded
+    from 16x16 with two upsampling levels, D = 128: a laptop-CPU hour or a GPU."""
+    cfg = _small_sizes(_tiny())
+    p = cfg.model.particles
+    p.obj_ch_mult_prior, p.bg_ch_mult = (1, 2), (1, 2, 2)
+    cfg.train.lr = 5e-4
+    return cfg
+
+
+def _small_reference() -> LpwmConfig:
+    """"small" with the reference's architecture choices and training recipe (as
+    "tiny-reference")."""
+    return _small_sizes(_tiny_reference())
 
 
 def _small_dlp() -> LpwmConfig:
@@ -92,9 +139,11 @@ def _dvae_from(base: typing.Callable[[], LpwmConfig], feat_dim: int, base_ch: in
 
 
 def _dvae_tiny() -> LpwmConfig:
-    """Next to "tiny" (1.0M parameters): 64x64, f = 8 (M = 64 patches), d_p = 16, D = 64;
-    0.9M parameters."""
-    return _dvae_from(_tiny, 16, 32, (1, 1, 2, 2))
+    """Next to "tiny": 32x32, f = 4 (M = 64 patches, as tiny's proposals), d_p = 16, D = 64,
+    Adam at 1e-3 (no transparency warm-up: the DVAE has no particles)."""
+    cfg = _dvae_from(_tiny, 16, 32, (1, 2, 2))
+    cfg.train.transparency_warmup = 0
+    return cfg
 
 
 def _dvae_small() -> LpwmConfig:
@@ -106,8 +155,11 @@ def _dvae_small() -> LpwmConfig:
 BUILTIN_PRESETS: dict[str, typing.Callable[[], LpwmConfig]] = {
     "tiny": _tiny,
     "tiny-dlp": _tiny_dlp,
+    "tiny-reference": _tiny_reference,
+    "tiny-v1": _tiny_v1,
     "small": _small,
     "small-dlp": _small_dlp,
+    "small-reference": _small_reference,
     "bench-small": _bench_small,
     "dvae-tiny": _dvae_tiny,
     "dvae-small": _dvae_small,

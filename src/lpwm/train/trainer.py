@@ -514,11 +514,13 @@ class Trainer:
     def _loss_cfg_at(self, step: int) -> LossConfig:
         """The loss config of optimizer step `step` (0-based). During `train.static_steps` every
         frame of a clip gets the static ELBO (n_static_frames = T + 1: a single-frame DLP stage,
-        no dynamics or context loss); during `train.context_kl_warmup` the context KL's scale
+        no dynamics or context loss unless `train.static_dynamics`, which trains them on
+        detached posteriors); during `train.context_kl_warmup` the context KL's scale
         rises in ten equal stages (few distinct values, for compile)."""
         tc, cfg = self.cfg.train, self.cfg.loss
         if step < tc.static_steps:
-            cfg = replace(cfg, n_static_frames=self.cfg.model.world.horizon + 1)
+            cfg = replace(cfg, n_static_frames=self.cfg.model.world.horizon + 1,
+                          dyn_detached=tc.static_dynamics)
         warm = tc.context_kl_warmup
         if step < warm:
             stage = math.floor(10 * step / warm) / 10
