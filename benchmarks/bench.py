@@ -23,8 +23,10 @@ process CPU time per run (cpu_median_s: on a shared machine, wall time grows wit
 load, CPU time much less), peak_rss_mb (ru_maxrss of the subprocess: model, data and the
 measurement itself), base_rss_mb (resident size before the first run), on CUDA peak_cuda_mb
 (torch.cuda.max_memory_allocated) and, for bench-small, the reference's figure and the speedup
-over it. ``--mode fast`` is bf16 autocast (``TrainConfig.bf16``), plus ``torch.compile`` of the
-training loss with ``--compile`` (``TrainConfig.compile``); see benchmarks/README.md.
+over it. ``--mode fast`` is fast mode's precision (``TrainConfig.fast``, ``lpwm.perf.fast_autocast``:
+bf16 autocast where the device runs bf16 natively, float32 elsewhere; the JSON line names it as
+``fast_dtype``); ``--compile`` also runs the training loss under ``torch.compile``
+(``TrainConfig.compile``) in either mode; see benchmarks/README.md.
 """
 from __future__ import annotations
 
@@ -92,11 +94,26 @@ def _sync(device) -> None:
 
 
 def _autocast(device, mode: str):
-    """bf16 autocast in fast mode (what the trainer does with train.bf16=true), else nothing."""
+    """Fast mode's precision (what the trainer does with train.fast=true): bf16 autocast where
+    the device runs bf16 natively, float32 elsewhere (`lpwm.perf.fast_autocast`; an lpwm older
+    than lpwm.perf gets bf16 autocast, as its train.bf16 did); nothing in fp32 mode."""
     import torch
     if mode != "fast":
         return contextlib.nullcontext()
-    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    try:
+        from lpwm.perf import fast_autocast
+    except ImportError:
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return fast_autocast(device)
+
+
+def _fast_dtype(device) -> str:
+    """The name of fast mode's compute dtype on `device` ("bfloat16" for an older lpwm)."""
+    try:
+        from lpwm.perf import fast_dtype
+    except ImportError:
+        return "bfloat16"
+    return str(fast_dtype(device)).removeprefix("torch.")
 
 
 def _timed(fn, device, warmup: int, repeats: int) -> dict:
@@ -170,9 +187,7 @@ def measure(args) -> dict:
     torch.manual_seed(0)
     device = _device(args.device)
     cfg = get_preset(args.preset)
-    if args.mode == "fast":
-        cfg.train.bf16 = True
-        cfg.train.compile = bool(args.compile)
+    cfg.train.compile = bool(args.compile)
     pcfg, T = cfg.model.particles, cfg.model.world.horizon
     model = build_model(cfg.model).to(device)
     res_extra = {}
@@ -182,6 +197,19 @@ def measure(args) -> dict:
     if args.recompute:
         from lpwm.particles.spatial import set_cnn_recompute
         res_extra["recompute_cnns"] = set_cnn_recompute(model, True)
+    if args.cnn_memory != "default":
+        try:
+            from lpwm.particles.spatial import set_cnn_memory
+        except ImportError:
+            raise SystemExit("bench: this lpwm has no set_cnn_memory (--cnn-memory)") from None
+        set_cnn_memory(model, args.cnn_memory)
+        res_extra["cnn_memory"] = args.cnn_memory
+    if args.malloc == "retain":
+        try:
+            from lpwm.perf import retain_freed_memory
+        except ImportError:
+            raise SystemExit("bench: this lpwm has no lpwm.perf (--malloc retain)") from None
+        res_extra["malloc_retain"] = retain_freed_memory(True)
     n_params = sum(p.numel() for p in model.parameters())
     batch = args.batch or (cfg.data.batch_size if args.name in ("train-step", "encode-decode") else 1)
     use_cache = None if args.cache == "default" else args.cache == "on"
@@ -189,6 +217,8 @@ def measure(args) -> dict:
                device=str(device), threads=torch.get_num_threads(), params=n_params,
                torch=torch.__version__, warmup=args.warmup, repeats=args.repeats)
     res.update(res_extra)
+    if args.mode == "fast":
+        res["fast_dtype"] = _fast_dtype(device)
     if args.compile:
         res["compile"] = True
     if use_cache is not None:
@@ -315,6 +345,7 @@ def _child_argv(args, name: str, batch: int | None) -> list[str]:
         argv.append("--compile")
     if args.recompute:
         argv.append("--recompute")
+    argv += ["--cnn-memory", args.cnn_memory, "--malloc", args.malloc]
     return argv
 
 
@@ -333,7 +364,7 @@ def parse_args(argv=None):
     p.add_argument("--preset", default="bench-small")
     p.add_argument("--mode", choices=("fp32", "fast"), default="fp32")
     p.add_argument("--compile", action="store_true",
-                   help="fast mode: also torch.compile the training loss (train.compile)")
+                   help="train-step: torch.compile the training loss (train.compile)")
     p.add_argument("--batch", type=int, default=0,
                    help="batch size (default: the preset's data.batch_size for train-step and "
                         "encode-decode, 1 for rollouts; 'all' runs rollouts at 1 and 4)")
@@ -351,6 +382,12 @@ def parse_args(argv=None):
                    help="decoder placement: per-particle boxes or the plain full canvas")
     p.add_argument("--recompute", action="store_true",
                    help="train-step: recompute the CNN activations in backward (less memory)")
+    p.add_argument("--cnn-memory", choices=("default", "lean", "keep", "recompute"),
+                   default="default", help="what the CNN stacks keep for backward "
+                                           "(lpwm.particles.spatial.set_cnn_memory)")
+    p.add_argument("--malloc", choices=("default", "retain"), default="default",
+                   help="retain: glibc keeps freed memory for reuse "
+                        "(lpwm.perf.retain_freed_memory)")
     p.add_argument("--out", default="", help="also append the JSON lines to this file")
     p.add_argument("--in-process", action="store_true",
                    help="measure in this process instead of a fresh subprocess")

@@ -2,12 +2,14 @@
 two versions of lpwm on a shared, noisy machine).
 
     .venv/bin/python benchmarks/compare.py train-step --src base=/tmp/old/src --src new=src \
-        [--rounds 3] [--args "--threads 2 --repeats 3"] [--env new:LPWM_X=1] [--out FILE]
+        [--rounds 3] [--args "--threads 2 --repeats 3"] [--env new:LPWM_X=1] \
+        [--tree-args new:--compile] [--out FILE]
 
 Each round runs `bench.py NAME --in-process` once for every source tree, in the order given
 (base, new, base, new, ...), each in a fresh subprocess with ``PYTHONPATH`` pointing at that
 tree (make one with ``git archive REV src | tar -x -C /tmp/old``) and the load average
-recorded before it starts. The same `bench.py` (this folder's) measures every tree, so the
+recorded before it starts. One tree may be listed twice under two labels, with different
+``--tree-args`` or ``--env``, to time two options of one version. The same `bench.py` (this folder's) measures every tree, so the
 trees must offer the API it calls. The summary gives, per tree, the median over rounds of the
 wall and CPU medians, and the median over rounds of the per-round ratio to the first tree
 (first / this: above 1 means faster than the first), which cancels most of a slow drift in
@@ -37,6 +39,8 @@ def parse_args(argv=None):
     p.add_argument("--args", default="", help="more bench.py arguments, one quoted string")
     p.add_argument("--env", action="append", default=[], metavar="LABEL:KEY=VALUE",
                    help="an environment variable for one tree's runs")
+    p.add_argument("--tree-args", action="append", default=[], metavar="LABEL:ARGS",
+                   help="more bench.py arguments for one tree's runs (e.g. new:--compile)")
     p.add_argument("--out", default="", help="append every run's JSON line to this file")
     args = p.parse_args(argv)
     if args.rounds < 1:
@@ -58,7 +62,13 @@ def parse_args(argv=None):
         if not sep or not sep2 or label not in envs or not key:
             p.error(f"--env {e!r}: expected LABEL:KEY=VALUE with LABEL one of {sorted(envs)}")
         envs[label][key] = value
-    return args, trees, envs
+    tree_args: dict[str, list[str]] = {t[0]: [] for t in trees}
+    for a in args.tree_args:
+        label, sep, more = a.partition(":")
+        if not sep or label not in tree_args:
+            p.error(f"--tree-args {a!r}: expected LABEL:ARGS with LABEL one of {sorted(envs)}")
+        tree_args[label] += shlex.split(more)
+    return args, trees, envs, tree_args
 
 
 def run_once(name: str, path: str, extra: list[str], env_extra: dict[str, str]) -> dict:
@@ -73,13 +83,13 @@ def run_once(name: str, path: str, extra: list[str], env_extra: dict[str, str]) 
 
 
 def main(argv=None) -> int:
-    args, trees, envs = parse_args(argv)
+    args, trees, envs, tree_args = parse_args(argv)
     extra = shlex.split(args.args)
     runs: dict[str, list[dict]] = {label: [] for label, _ in trees}
     for r in range(args.rounds):
         for label, path in trees:
             load1 = os.getloadavg()[0]
-            res = run_once(args.name, path, extra, envs[label])
+            res = run_once(args.name, path, extra + tree_args[label], envs[label])
             res.update(src=label, path=path, round=r, load1=round(load1, 2))
             runs[label].append(res)
             line = json.dumps(res)

@@ -583,3 +583,34 @@ def test_data_goal_future_gives_the_training_windows_later_frames_as_goals(tmp_p
     cfg.data.goal, cfg.data.max_goal_dist = "future", -1
     with pytest.raises(ConfigError, match="data.max_goal_dist"):
         cfg.validate()
+
+
+# ------------------------------------------------------------------ train.fast / train.bf16
+
+
+class _StandInRecordingAutocast(StandInModel):
+    """The stand-in that records, per loss call, whether bf16 autocast was on."""
+
+    def __init__(self):
+        super().__init__()
+        self.autocast: list[bool] = []
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        on = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+        self.autocast.append(on)
+        return super().compute_loss(batch, loss_cfg, warmup)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_fast_mode_runs_bf16_only_where_native_and_bf16_forces_it(tmp_path, native, monkeypatch):
+    import lpwm.perf as perf
+    monkeypatch.setattr(perf, "cpu_flags", lambda: frozenset({"amx_bf16"} if native else {"avx2"}))
+    for name, train in (("fast", dict(fast=True)), ("bf16", dict(bf16=True)), ("fp32", {})):
+        model = _StandInRecordingAutocast()
+        trainer = make_trainer(tmp_path / name, standin_config(steps=2, **train), model=model)
+        trainer.fit()
+        expected = name == "bf16" or (name == "fast" and native)
+        assert model.autocast and all(on == expected for on in model.autocast), name
+        notes = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").open()]
+        emulated = [n for n in notes if "no native bf16" in json.dumps(n)]
+        assert bool(emulated) == (not native and name != "fp32"), name

@@ -275,6 +275,10 @@ class TrainConfig:
     eval_every: int = 0
     seed: int = 0
     device: str = "auto"
+    # fast mode (lpwm.perf.fast_autocast): bf16 autocast where the device runs bf16 natively
+    # (AMX/AVX512-BF16 CPUs, CUDA GPUs with bf16), float32 elsewhere, where emulated bf16 is
+    # several times slower than float32; bf16 forces bf16 autocast on every device
+    fast: bool = False
     bf16: bool = False
     compile: bool = False
     max_minutes: float = 0.0  # 0 = no time limit

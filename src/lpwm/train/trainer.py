@@ -40,7 +40,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
-from lpwm.config import ConfigError, LossConfig, LpwmConfig
+from lpwm.config import ConfigError, LossConfig, LpwmConfig, TrainConfig
+from lpwm.perf import fast_dtype, native_bf16
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (
     CheckpointError,
@@ -60,6 +61,19 @@ _NO_STEP = 2 ** 62
 # magnitude grew by more than these factors since the previous good checkpoint (or the start).
 _GOOD_RMS_GROWTH = 10.0
 _GOOD_MAX_GROWTH = 100.0
+
+
+def _uses_bf16(tc: TrainConfig, device: torch.device, notes: list[str]) -> bool:
+    """Whether the loss runs under bf16 autocast: always with `train.bf16`, with `train.fast`
+    where the device runs bf16 natively (`lpwm.perf.fast_dtype`); a note says what was chosen
+    when the device has no native bf16."""
+    native = native_bf16(device)
+    if tc.bf16 and not native:
+        notes.append(f"train.bf16: {device} has no native bf16, so bf16 is emulated and slower "
+                     "than float32 (train.fast=true runs float32 there)")
+    if tc.fast and not tc.bf16 and not native:
+        notes.append(f"train.fast: {device} has no native bf16, so fast mode trains in float32")
+    return bool(tc.bf16 or (tc.fast and fast_dtype(device) == torch.bfloat16))
 
 
 class NonFiniteLossError(RuntimeError):
@@ -203,6 +217,7 @@ class Trainer:
         train_data, self.val_data, self.collate_fn = self._datasets(train_data, val_data,
                                                                     collate_fn, notes)
         self._cuda = self.device.type == "cuda"
+        self._bf16 = _uses_bf16(tc, self.device, notes)
         self.stream = BatchStream(train_data, self.collate_fn, self.cfg.data.batch_size,
                                   self.info, tc.seed, self.cfg.data.num_workers, self._cuda)
         shown = self.val_data if self.val_data is not None else train_data
@@ -479,7 +494,7 @@ class Trainer:
 
     def _autocast(self):
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
-                              enabled=self.cfg.train.bf16)
+                              enabled=self._bf16)
 
     def _train_step(self, warmup: bool) -> tuple[torch.Tensor, dict[str, Any]]:
         """One optimizer step over `grad_accum` micro-batches; returns the mean loss and logs."""
