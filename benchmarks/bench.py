@@ -204,12 +204,14 @@ def measure(args) -> dict:
             raise SystemExit("bench: this lpwm has no set_cnn_memory (--cnn-memory)") from None
         set_cnn_memory(model, args.cnn_memory)
         res_extra["cnn_memory"] = args.cnn_memory
-    if args.malloc == "retain":
+    if args.malloc != "glibc" and device.type == "cpu" and args.name == "train-step":
         try:
             from lpwm.perf import retain_freed_memory
-        except ImportError:
-            raise SystemExit("bench: this lpwm has no lpwm.perf (--malloc retain)") from None
-        res_extra["malloc_retain"] = retain_freed_memory(True)
+        except ImportError:  # an lpwm older than lpwm.perf: glibc's defaults
+            if args.malloc == "retain":
+                raise SystemExit("bench: this lpwm has no lpwm.perf (--malloc retain)") from None
+        else:
+            res_extra["malloc_retain"] = retain_freed_memory(True)
     n_params = sum(p.numel() for p in model.parameters())
     batch = args.batch or (cfg.data.batch_size if args.name in ("train-step", "encode-decode") else 1)
     use_cache = None if args.cache == "default" else args.cache == "on"
@@ -385,9 +387,10 @@ def parse_args(argv=None):
     p.add_argument("--cnn-memory", choices=("default", "lean", "keep", "recompute"),
                    default="default", help="what the CNN stacks keep for backward "
                                            "(lpwm.particles.spatial.set_cnn_memory)")
-    p.add_argument("--malloc", choices=("default", "retain"), default="default",
-                   help="retain: glibc keeps freed memory for reuse "
-                        "(lpwm.perf.retain_freed_memory)")
+    p.add_argument("--malloc", choices=("auto", "retain", "glibc"), default="auto",
+                   help="train-step on the CPU: glibc keeps freed memory for the next step "
+                        "(retain, lpwm.perf.retain_freed_memory, what the trainer does by "
+                        "default: auto where lpwm.perf exists) or returns it (glibc)")
     p.add_argument("--out", default="", help="also append the JSON lines to this file")
     p.add_argument("--in-process", action="store_true",
                    help="measure in this process instead of a fresh subprocess")

@@ -614,3 +614,12 @@ def test_fast_mode_runs_bf16_only_where_native_and_bf16_forces_it(tmp_path, nati
         notes = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").open()]
         emulated = [n for n in notes if "no native bf16" in json.dumps(n)]
         assert bool(emulated) == (not native and name != "fp32"), name
+
+
+@pytest.mark.parametrize("retain", [True, False])
+def test_cpu_trainer_keeps_freed_memory_unless_told_not_to(tmp_path, retain, monkeypatch):
+    import lpwm.train.trainer as trainer_mod
+    calls = []
+    monkeypatch.setattr(trainer_mod, "retain_freed_memory", lambda on=True: calls.append(on))
+    make_trainer(tmp_path / "run", standin_config(steps=1, retain_freed_memory=retain))
+    assert calls == ([True] if retain else [])

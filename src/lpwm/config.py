@@ -281,6 +281,10 @@ class TrainConfig:
     fast: bool = False
     bf16: bool = False
     compile: bool = False
+    # on the CPU, glibc keeps the memory each step frees for the next one instead of returning
+    # it to the kernel (lpwm.perf.retain_freed_memory): about a fifth less CPU time per step at
+    # bench-small (no page faults) for a resident size that stays at its peak
+    retain_freed_memory: bool = True
     max_minutes: float = 0.0  # 0 = no time limit
     # initial weights (fine-tuning): a run folder, a checkpoint folder or a .safetensors file of
     # this model's state dict; "" = random initialisation. Not used when a run is resumed.

@@ -41,7 +41,7 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
 from lpwm.config import ConfigError, LossConfig, LpwmConfig, TrainConfig
-from lpwm.perf import fast_dtype, native_bf16
+from lpwm.perf import fast_dtype, native_bf16, retain_freed_memory
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (
     CheckpointError,
@@ -218,6 +218,8 @@ class Trainer:
                                                                     collate_fn, notes)
         self._cuda = self.device.type == "cuda"
         self._bf16 = _uses_bf16(tc, self.device, notes)
+        if tc.retain_freed_memory and self.device.type == "cpu":
+            retain_freed_memory(True)  # for the whole process: the trainer owns it
         self.stream = BatchStream(train_data, self.collate_fn, self.cfg.data.batch_size,
                                   self.info, tc.seed, self.cfg.data.num_workers, self._cuda)
         shown = self.val_data if self.val_data is not None else train_data
