@@ -204,7 +204,10 @@ def measure(args) -> dict:
             raise SystemExit("bench: this lpwm has no set_cnn_memory (--cnn-memory)") from None
         set_cnn_memory(model, args.cnn_memory)
         res_extra["cnn_memory"] = args.cnn_memory
-    if args.malloc != "glibc" and device.type == "cpu" and args.name == "train-step":
+    # auto: what lpwm does, i.e. the trainer's default on the CPU (rollouts and evaluation
+    # leave glibc's settings alone); retain: for every benchmark
+    if args.malloc == "retain" or (args.malloc == "auto" and device.type == "cpu"
+                                   and args.name == "train-step"):
         try:
             from lpwm.perf import retain_freed_memory
         except ImportError:  # an lpwm older than lpwm.perf: glibc's defaults
@@ -388,9 +391,9 @@ def parse_args(argv=None):
                    default="default", help="what the CNN stacks keep for backward "
                                            "(lpwm.particles.spatial.set_cnn_memory)")
     p.add_argument("--malloc", choices=("auto", "retain", "glibc"), default="auto",
-                   help="train-step on the CPU: glibc keeps freed memory for the next step "
-                        "(retain, lpwm.perf.retain_freed_memory, what the trainer does by "
-                        "default: auto where lpwm.perf exists) or returns it (glibc)")
+                   help="retain: glibc keeps freed memory for the next run "
+                        "(lpwm.perf.retain_freed_memory); glibc: its defaults; auto: retain "
+                        "for train-step on the CPU (the trainer's default) where lpwm.perf exists")
     p.add_argument("--out", default="", help="also append the JSON lines to this file")
     p.add_argument("--in-process", action="store_true",
                    help="measure in this process instead of a fresh subprocess")

@@ -623,3 +623,28 @@ def test_cpu_trainer_keeps_freed_memory_unless_told_not_to(tmp_path, retain, mon
     monkeypatch.setattr(trainer_mod, "retain_freed_memory", lambda on=True: calls.append(on))
     make_trainer(tmp_path / "run", standin_config(steps=1, retain_freed_memory=retain))
     assert calls == ([True] if retain else [])
+
+
+def test_compiled_loss_trains_like_the_eager_one(tmp_path, monkeypatch):
+    """train.compile wraps the loss in torch.compile (here with the aot_eager backend: dynamo's
+    trace and AOT autograd without inductor's C++ build) and trains to the eager weights."""
+    compiled = []
+    real_compile = torch.compile
+
+    def compile_aot_eager(fn, **kwargs):
+        compiled.append(fn)
+        return real_compile(fn, backend="aot_eager", **kwargs)
+
+    weights = {}
+    for name, on in (("eager", False), ("compiled", True)):
+        monkeypatch.setattr(torch, "compile", compile_aot_eager)
+        trainer = make_trainer(tmp_path / name, standin_config(steps=3, compile=on))
+        trainer.fit()
+        monkeypatch.undo()
+        weights[name] = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
+    assert len(compiled) == 1
+    torch.manual_seed(0)
+    init = StandInModel().state_dict()  # make_trainer's initial weights
+    assert not torch.equal(weights["compiled"]["enc.weight"], init["enc.weight"])
+    for k, v in weights["eager"].items():
+        torch.testing.assert_close(weights["compiled"][k], v, rtol=1e-5, atol=1e-6, msg=k)
