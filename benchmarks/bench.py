@@ -197,13 +197,18 @@ def measure(args) -> dict:
     if args.recompute:
         from lpwm.particles.spatial import set_cnn_recompute
         res_extra["recompute_cnns"] = set_cnn_recompute(model, True)
-    if args.cnn_memory != "default":
+    # auto: what the trainer does (train.cnn_memory=auto: keep in fast mode, else the
+    # library's default); an lpwm without memory modes is left as it is
+    memory = args.cnn_memory if args.cnn_memory != "auto" else ("keep" if args.mode == "fast" else "")
+    if memory:
         try:
             from lpwm.particles.spatial import set_cnn_memory
         except ImportError:
-            raise SystemExit("bench: this lpwm has no set_cnn_memory (--cnn-memory)") from None
-        set_cnn_memory(model, args.cnn_memory)
-        res_extra["cnn_memory"] = args.cnn_memory
+            if args.cnn_memory != "auto":
+                raise SystemExit("bench: this lpwm has no set_cnn_memory (--cnn-memory)") from None
+        else:
+            set_cnn_memory(model, memory)
+            res_extra["cnn_memory"] = memory
     # auto: what lpwm does, i.e. the trainer's default on the CPU (rollouts and evaluation
     # leave glibc's settings alone); retain: for every benchmark
     if args.malloc == "retain" or (args.malloc == "auto" and device.type == "cpu"
@@ -387,9 +392,10 @@ def parse_args(argv=None):
                    help="decoder placement: per-particle boxes or the plain full canvas")
     p.add_argument("--recompute", action="store_true",
                    help="train-step: recompute the CNN activations in backward (less memory)")
-    p.add_argument("--cnn-memory", choices=("default", "lean", "keep", "recompute"),
-                   default="default", help="what the CNN stacks keep for backward "
-                                           "(lpwm.particles.spatial.set_cnn_memory)")
+    p.add_argument("--cnn-memory", choices=("auto", "lean", "keep", "recompute"),
+                   default="auto", help="what the CNN stacks keep for backward "
+                                        "(lpwm.particles.spatial.set_cnn_memory; auto: as "
+                                        "train.cnn_memory=auto, keep in fast mode)")
     p.add_argument("--malloc", choices=("auto", "retain", "glibc"), default="auto",
                    help="retain: glibc keeps freed memory for the next run "
                         "(lpwm.perf.retain_freed_memory); glibc: its defaults; auto: retain "

@@ -648,3 +648,21 @@ def test_compiled_loss_trains_like_the_eager_one(tmp_path, monkeypatch):
     assert not torch.equal(weights["compiled"]["enc.weight"], init["enc.weight"])
     for k, v in weights["eager"].items():
         torch.testing.assert_close(weights["compiled"][k], v, rtol=1e-5, atol=1e-6, msg=k)
+
+
+@pytest.mark.parametrize("train,mode", [({}, "lean"), ({"fast": True}, "keep"),
+                                        ({"fast": True, "cnn_memory": "recompute"}, "recompute"),
+                                        ({"cnn_memory": "keep"}, "keep")])
+def test_cnn_memory_mode_of_a_run(tmp_path, train, mode):
+    from lpwm.models import build_model
+    from lpwm.nn.cnn import CNNDecoder, CNNEncoder
+    from lpwm.particles.spatial import set_cnn_memory
+    from lpwm.presets import get_preset
+    cfg = standin_config(steps=1, **train)
+    model = build_model(get_preset("tiny").model)
+    set_cnn_memory(model, "keep" if mode != "keep" else "lean")  # the trainer must change it
+    make_trainer(tmp_path / "run", cfg, model=model)
+    stacks = [m for m in model.modules() if isinstance(m, (CNNEncoder, CNNDecoder))]
+    assert stacks and all(m.memory == mode for m in stacks)
+    with pytest.raises(ConfigError, match="cnn_memory"):
+        standin_config(cnn_memory="none")

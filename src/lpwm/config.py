@@ -285,6 +285,11 @@ class TrainConfig:
     # it to the kernel (lpwm.perf.retain_freed_memory): about a fifth less CPU time per step at
     # bench-small (no page faults) for a resident size that stays at its peak
     retain_freed_memory: bool = True
+    # what the particle CNNs keep for backward (lpwm.particles.spatial.set_cnn_memory; every
+    # mode gives bit-identical gradients): "lean" (a third of the activations, the element-wise
+    # work once more in backward), "keep" (everything: the fastest), "recompute" (the least
+    # memory, one more CNN forward); "auto" = keep in fast mode, lean otherwise
+    cnn_memory: str = "auto"
     max_minutes: float = 0.0  # 0 = no time limit
     # initial weights (fine-tuning): a run folder, a checkpoint folder or a .safetensors file of
     # this model's state dict; "" = random initialisation. Not used when a run is resumed.
@@ -313,6 +318,7 @@ class TrainConfig:
                 raise ConfigError(f"{prefix}.{name} must be >= 0")
         if self.lr <= 0:
             raise ConfigError(f"{prefix}.lr must be > 0")
+        _choice(self, prefix, "cnn_memory", ["auto", "lean", "keep", "recompute"])
 
 
 @dataclass

@@ -41,6 +41,7 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
 from lpwm.config import ConfigError, LossConfig, LpwmConfig, TrainConfig
+from lpwm.particles.spatial import set_cnn_memory
 from lpwm.perf import fast_dtype, native_bf16, retain_freed_memory
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (
@@ -74,6 +75,15 @@ def _uses_bf16(tc: TrainConfig, device: torch.device, notes: list[str]) -> bool:
     if tc.fast and not tc.bf16 and not native:
         notes.append(f"train.fast: {device} has no native bf16, so fast mode trains in float32")
     return bool(tc.bf16 or (tc.fast and fast_dtype(device) == torch.bfloat16))
+
+
+def cnn_memory_mode(tc: TrainConfig) -> str:
+    """The particle CNNs' memory mode of a run: `train.cnn_memory`, where "auto" is "keep" in
+    fast mode (the fastest; the gradients are bit-identical in every mode) and "lean"
+    otherwise (a third of the CNN activations, for some more time per step)."""
+    if tc.cnn_memory != "auto":
+        return tc.cnn_memory
+    return "keep" if tc.fast else "lean"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -220,6 +230,7 @@ class Trainer:
         self._bf16 = _uses_bf16(tc, self.device, notes)
         if tc.retain_freed_memory and self.device.type == "cpu":
             retain_freed_memory(True)  # for the whole process: the trainer owns it
+        set_cnn_memory(self.model, cnn_memory_mode(tc))
         self.stream = BatchStream(train_data, self.collate_fn, self.cfg.data.batch_size,
                                   self.info, tc.seed, self.cfg.data.num_workers, self._cuda)
         shown = self.val_data if self.val_data is not None else train_data
