@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The test suite and the benchmarks on a CUDA machine, in under 10 minutes (one H100/H200,
-# 16 cores). Results: $OUT/pytest.txt, $OUT/bench_fp32.jsonl, $OUT/bench_fast.jsonl.
+# 16 cores). Results: $OUT/pytest.txt, $OUT/bench_fp32.jsonl, $OUT/bench_fast.jsonl and, when
+# there is time left, $OUT/bench_compile.jsonl (train-step under torch.compile).
 #
 #   benchmarks/run_gpu.sh                 # OUT=benchmarks/results-gpu, PY=.venv/bin/python
 #   OUT=/tmp/res PY=python benchmarks/run_gpu.sh
@@ -31,4 +32,10 @@ for line in open(sys.argv[1]):
           f"(min {r['min_s']:.4f}, max {r['max_s']:.4f}), peak_cuda_mb {r.get('peak_cuda_mb')}")
 PYEOF
 done
+# torch.compile of the training loss (fp32), in whatever is left of the 10 minutes
+left=$(( 570 - ($(date +%s) - start) ))
+if [ "$left" -gt 60 ]; then
+    timeout "$left" "$PY" benchmarks/bench.py train-step --device cuda --compile --repeats 5 \
+        --out "$OUT/bench_compile.jsonl" > /dev/null || echo "compile: failed or over ${left} s"
+fi
 echo "total: $(( $(date +%s) - start )) s"
