@@ -9,12 +9,12 @@ Each round runs `bench.py NAME --in-process` once for every source tree, in the 
 (base, new, base, new, ...), each in a fresh subprocess with ``PYTHONPATH`` pointing at that
 tree (make one with ``git archive REV src | tar -x -C /tmp/old``) and the load average
 recorded before it starts. One tree may be listed twice under two labels, with different
-``--tree-args`` or ``--env``, to time two options of one version. The same `bench.py` (this folder's) measures every tree, so the
-trees must offer the API it calls. The summary gives, per tree, the median over rounds of the
-wall and CPU medians, and the median over rounds of the per-round ratio to the first tree
-(first / this: above 1 means faster than the first), which cancels most of a slow drift in
-the machine's load. Every run's JSON line (with ``src``, ``round`` and ``load1``) goes to
---out when given.
+``--tree-args`` or ``--env``, to time two options of one version. The same `bench.py` (this
+folder's) measures every tree, so the trees must offer the API it calls. The summary gives,
+per tree, the median over rounds of the wall and CPU medians, and the median over rounds of
+the per-round ratio to the first tree (first / this: above 1 means faster than the first),
+which cancels most of a slow drift in the machine's load. Every run's JSON line (with
+``src``, ``round`` and ``load1``) goes to --out when given.
 """
 from __future__ import annotations
 

@@ -145,7 +145,7 @@ def main(argv=None) -> int:
         res[f"{key}_fast_within_fp32_spread"] = bool(lo <= fast_mean <= hi)
         res[f"{key}_rel_diff_fast_vs_fp32"] = round(statistics.fmean(
             abs(f[key] - r[key]) / max(abs(r[key]), 1e-9)
-            for f, r in zip(runs["fast"], runs["fp32"])), 4)
+            for f, r in zip(runs["fast"], runs["fp32"], strict=True)), 4)
         res[f"{key}_rel_diff_fp32_seeds"] = round(statistics.fmean(
             abs(a - b) / max(abs(a), 1e-9) for i, a in enumerate(ref) for b in ref[i + 1:]), 4)
     print(json.dumps(res))
