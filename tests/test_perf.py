@@ -28,27 +28,35 @@ def test_cpu_flags_read_this_machine():
         assert flags == frozenset(line.partition(":")[2].split())
 
 
-def _rss_mb() -> float:
-    import os
+# Run in a fresh process (the heap of the test process depends on the tests before): allocate
+# and touch a 256 MB block twice, print how many MB the second free gave back to the kernel.
+_FREE_PROBE = """
+import os, sys, torch
+import lpwm.perf as perf
+if sys.argv[1] == "retain":
+    assert perf.retain_freed_memory(True)
+def rss():
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+for _ in range(2):
+    x = torch.ones(64 * 2 ** 20)
+    before = rss()
+    del x
+    given_back = before - rss()
+print(given_back)
+"""
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_retained_memory_stays_resident_after_a_free():
     """With glibc's defaults a freed 256 MB block goes back to the kernel; retained, it stays
     resident for the next allocation (measured on the process's own resident size)."""
-    def rss_after_free() -> float:
-        x = torch.ones(64 * 2 ** 20)  # 256 MB, touched
-        before = _rss_mb()
-        del x
-        return before - _rss_mb()  # how much the free gave back
+    import subprocess
 
-    try:
-        assert perf.retain_freed_memory(False)
-        assert rss_after_free() > 200
-        assert perf.retain_freed_memory(True)
-        rss_after_free()  # the first block after the switch may still be a mapping
-        assert rss_after_free() < 50
-    finally:
-        perf.retain_freed_memory(False)
+    def given_back(mode: str) -> float:
+        out = subprocess.run([sys.executable, "-c", _FREE_PROBE, mode], capture_output=True,
+                             text=True, check=True).stdout
+        return float(out.split()[-1])
+
+    assert given_back("glibc") > 200
+    assert given_back("retain") < 50
