@@ -42,7 +42,7 @@ from torch.utils.data.distributed import DistributedSampler
 
 from lpwm.config import ConfigError, LossConfig, LpwmConfig, TrainConfig
 from lpwm.particles.spatial import set_cnn_memory
-from lpwm.perf import fast_dtype, native_bf16, retain_freed_memory
+from lpwm.perf import native_bf16, retain_freed_memory
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (
     CheckpointError,
@@ -66,7 +66,7 @@ _GOOD_MAX_GROWTH = 100.0
 
 def _uses_bf16(tc: TrainConfig, device: torch.device, notes: list[str]) -> bool:
     """Whether the loss runs under bf16 autocast: always with `train.bf16`, with `train.fast`
-    where the device runs bf16 natively (`lpwm.perf.fast_dtype`); a note says what was chosen
+    where the device runs bf16 natively (as `lpwm.perf.fast_dtype`); a note says what was chosen
     when the device has no native bf16."""
     native = native_bf16(device)
     if tc.bf16 and not native:
@@ -74,7 +74,7 @@ def _uses_bf16(tc: TrainConfig, device: torch.device, notes: list[str]) -> bool:
                      "than float32 (train.fast=true runs float32 there)")
     if tc.fast and not tc.bf16 and not native:
         notes.append(f"train.fast: {device} has no native bf16, so fast mode trains in float32")
-    return bool(tc.bf16 or (tc.fast and fast_dtype(device) == torch.bfloat16))
+    return bool(tc.bf16 or (tc.fast and native))
 
 
 def cnn_memory_mode(tc: TrainConfig) -> str:
