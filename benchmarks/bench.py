@@ -198,8 +198,11 @@ def measure(args) -> dict:
         from lpwm.particles.spatial import set_cnn_recompute
         res_extra["recompute_cnns"] = set_cnn_recompute(model, True)
     # auto: what the trainer does (train.cnn_memory=auto: keep in fast mode, else the
-    # library's default); an lpwm without memory modes is left as it is
-    memory = args.cnn_memory if args.cnn_memory != "auto" else ("keep" if args.mode == "fast" else "")
+    # library's default) unless --recompute said otherwise; an lpwm without memory modes is
+    # left as it is
+    memory = args.cnn_memory
+    if memory == "auto":
+        memory = "keep" if args.mode == "fast" and not args.recompute else ""
     if memory:
         try:
             from lpwm.particles.spatial import set_cnn_memory
