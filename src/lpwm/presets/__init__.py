@@ -1,7 +1,10 @@
 """Named configurations, all registered here: `get_preset(name)` and `PRESETS`.
 
 - the presets written in code (`lpwm.presets.builtin`): "tiny", "tiny-dlp", "small",
-  "small-dlp", "bench-small", and the DVAE baseline's "dvae-tiny", "dvae-small";
+  "small-dlp" (the default training recipe, docs/training.md), "tiny-reference",
+  "small-reference" (the same sizes with the reference's architecture choices and recipe),
+  "tiny-v1" (the tiny preset of earlier versions), "bench-small", and the DVAE baseline's
+  "dvae-tiny", "dvae-small";
 - the paper's per-dataset configurations, `paper/<name>`.
 
 `paper/*.json` are the reference implementation's `configs/*.json`, unchanged (its keys; see

@@ -1,0 +1,49 @@
+"""benchmarks/time_to_quality.py: its options, recipes and verdict (the benchmark itself trains for
+minutes and is not run here)."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from lpwm.presets import get_preset
+
+PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "time_to_quality.py"
+
+
+@pytest.fixture(scope="module")
+def ttq():
+    spec = importlib.util.spec_from_file_location("time_to_quality", PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_recipe_names_a_preset_of_its_image_size(ttq):
+    for recipe, by_size in ttq.RECIPES.items():
+        for size, name in by_size.items():
+            assert get_preset(name).model.particles.image_size == size, (recipe, size, name)
+    assert ttq.RECIPES["default"] == {32: "tiny", 64: "small"}
+
+
+def test_options_are_checked(ttq, capsys):
+    args = ttq.parse_args(["--steps", "700", "--points", "2"])
+    assert args.steps == 700 and args.points == 2 and args.recipe == "default"
+    for bad, says in ((["--steps", "1", "--points", "2"], "fewer than --points"),
+                      (["--worlds", "sprites,nope"], "unknown nope"),
+                      (["--minutes", "0"], "--minutes must be > 0")):
+        with pytest.raises(SystemExit):
+            ttq.parse_args(bad)
+        assert says in capsys.readouterr().err
+
+
+def test_met_needs_both_metrics_above_copy_last_and_nine_tenths_found(ttq):
+    row = dict(psnr=20.0, copy_psnr=19.0, ssim=0.6, copy_ssim=0.5, found=0.9)
+    assert ttq.met(row)
+    assert not ttq.met({**row, "ssim": 0.4})
+    assert not ttq.met({**row, "psnr": 18.0})
+    assert not ttq.met({**row, "found": 0.89})
+    assert not ttq.met({**row, "found": None})  # a model without particles
+    line = ttq.format_row({**row, "world": "sprites", "size": 32, "step": 700, "train_min": 10.0,
+                           "cpu_min": 16.0, "val_elbo": 6.2, "active": 4.8, "objects": 3.9,
+                           "fg_iou": 0.43})
+    assert line.startswith("| sprites | 32 | 700 |") and "90%" in line and line.endswith("| yes |")
