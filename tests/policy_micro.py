@@ -59,9 +59,9 @@ def write_micro_dataset(root: Path) -> Path:
     return root
 
 
-def load_script(name: str):
-    """scripts/NAME.py as a module."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+def load_script(name: str, folder: str = "scripts"):
+    """FOLDER/NAME.py of the repository (scripts/, benchmarks/) as a module."""
+    path = Path(__file__).resolve().parents[1] / folder / f"{name}.py"
     spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -1,21 +1,16 @@
 """The agent metrics of scripts/conditioning_check.py on ground-truth and displaced frames."""
-import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
+from policy_micro import load_script
 
 from lpwm.data import generators
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "conditioning_check.py"
 
 
 @pytest.fixture(scope="module")
 def check():
-    spec = importlib.util.spec_from_file_location("conditioning_check", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("conditioning_check")
 
 
 @pytest.fixture(scope="module")

@@ -1,21 +1,14 @@
 """benchmarks/time_to_quality.py: its options, recipes and verdict (the benchmark itself trains for
 minutes and is not run here)."""
-import importlib.util
-from pathlib import Path
-
 import pytest
+from policy_micro import load_script
 
 from lpwm.presets import get_preset
-
-PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "time_to_quality.py"
 
 
 @pytest.fixture(scope="module")
 def ttq():
-    spec = importlib.util.spec_from_file_location("time_to_quality", PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("time_to_quality", "benchmarks")
 
 
 def test_every_recipe_names_a_preset_of_its_image_size(ttq):
