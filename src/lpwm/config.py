@@ -24,12 +24,10 @@ class ConfigError(ValueError):
 
 
 def _decoder_levels(prefix: str, kind: str, res: int, side: int, what: str) -> None:
-    """A CNN decoder from res x res up to side x side: side = res * 2^n, n >= 0 (it upsamples
-    n times, with the first n + 1 levels of *_ch_mult)."""
-    n_up = 0
-    while 0 < res << n_up < side:
-        n_up += 1
-    if res <= 0 or res << n_up != side:
+    """A CNN decoder upsamples res x res to side x side by doubling: side / res must be a power
+    of 2 (1 included)."""
+    ratio = side // res if res > 0 else 0
+    if ratio < 1 or ratio * res != side or ratio & (ratio - 1):
         raise ConfigError(f"{prefix}.{kind}_res_from_fc={res} must be {what} divided by a "
                           "power of 2 (1, 2, 4, ...)")
 
@@ -307,8 +305,8 @@ class TrainConfig:
     # single-image DLP before the dynamics and context losses start; 0 = off
     static_steps: int = 0
     # during the static stage, the dynamics and context modules learn too (loss.dyn_detached:
-    # their KL terms on every transition, with the particle posteriors detached), so that the
-    # dynamic ELBO does not start from an untrained prior
+    # their KL terms on every transition, on detached particles), so that the dynamic ELBO
+    # does not start from an untrained prior
     static_dynamics: bool = False
 
     def validate(self, prefix: str) -> None:
