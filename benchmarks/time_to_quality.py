@@ -1,6 +1,7 @@
 """Time to quality: train from scratch on generated worlds and record, against training time and
-steps, the validation ELBO, `lpwm eval` PSNR / SSIM (cond 2, pred 10) beside copy-last, and
-object discovery (`lpwm.eval.discovery`: the share of objects with an active particle within a
+steps, the validation ELBO, `lpwm eval` PSNR / SSIM (cond 2, pred 10) beside copy-last (and
+the first predicted frame's PSNR, and the reconstruction of the predicted frames: the ceiling
+of the prediction), and object discovery (`lpwm.eval.discovery`: the share of objects with an active particle within a
 few pixels, and the IoU of the particles' foreground with the true one).
 
     .venv/bin/python benchmarks/time_to_quality.py                          # 32x32, 4 worlds
@@ -24,6 +25,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 WORLDS = {
     "sprites": ("sprites", {}),
@@ -101,6 +103,31 @@ def validation_elbo(model, data: Path, cfg, max_batches: int = 20) -> float:
     return total / max(n, 1)
 
 
+def reconstruction_scores(model, data: Path, eval_episodes: int, cond: int = 2, pred: int = 10
+                          ) -> tuple[Optional[float], Optional[float]]:
+    """PSNR and SSIM of the model's reconstruction (encode, render) of the frames that the
+    evaluation predicts: the ceiling of its predictions. (None, None) for a model without
+    particles (the DVAE)."""
+    import torch
+
+    from lpwm.eval.protocol import clip_batches, model_inputs
+    from lpwm.metrics.image import psnr, ssim
+
+    if not callable(getattr(model, "decode_selected", None)):
+        return None, None
+    device = next(model.parameters()).device
+    batches, _, _ = clip_batches(data, "test", cond + pred, 8, eval_episodes)
+    ps, ss = [], []
+    with torch.no_grad():
+        for batch, _names in batches:
+            x = model_inputs(model, batch, device).x[:, cond:cond + pred]
+            enc = model.encode(x, deterministic=True)
+            rec = model.to_rgb(model.decode_selected(enc.state, enc.render_idx).rec).clamp(0, 1)
+            ps.append(psnr(rec, x).flatten())
+            ss.append(ssim(rec, x).flatten())
+    return float(torch.cat(ps).mean()), float(torch.cat(ss).mean())
+
+
 def measure(model, data: Path, cfg, eval_episodes: int) -> dict:
     from lpwm.eval.discovery import DiscoveryUnavailable, object_discovery
     from lpwm.eval.protocol import EvalSettings, evaluate
@@ -111,7 +138,9 @@ def measure(model, data: Path, cfg, eval_episodes: int) -> dict:
                                              max_episodes=eval_episodes))
     row = {"val_elbo": validation_elbo(model, data, cfg),
            "psnr": res["model"]["psnr"]["mean"], "ssim": res["model"]["ssim"]["mean"],
-           "copy_psnr": res["copy_last"]["psnr"]["mean"], "copy_ssim": res["copy_last"]["ssim"]["mean"]}
+           "copy_psnr": res["copy_last"]["psnr"]["mean"], "copy_ssim": res["copy_last"]["ssim"]["mean"],
+           "psnr_first": res["model"]["psnr"]["per_step"][0]}
+    row["rec_psnr"], row["rec_ssim"] = reconstruction_scores(model, data, eval_episodes)
     try:
         d = object_discovery(model, data, split="test", max_episodes=eval_episodes)
         row.update(found=d.found, fg_iou=d.fg_iou, active=d.active_per_frame,
@@ -167,7 +196,7 @@ def _f(v, digits=2, pct=False) -> str:
 
 
 HEADER = ("| world | size | step | train min | CPU min | val ELBO | PSNR (copy) | SSIM (copy) | "
-          "found | active / objects | fg IoU | met |")
+          "PSNR 1st | rec PSNR / SSIM | found | active / objects | fg IoU | met |")
 
 
 def met(row: dict) -> bool:
@@ -179,7 +208,8 @@ def met(row: dict) -> bool:
 def format_row(r: dict) -> str:
     return (f"| {r['world']} | {r['size']} | {r['step']} | {r['train_min']:.1f} | "
             f"{r['cpu_min']:.1f} | {r['val_elbo']:.2f} | {_f(r['psnr'])} ({_f(r['copy_psnr'])}) | "
-            f"{_f(r['ssim'], 3)} ({_f(r['copy_ssim'], 3)}) | {_f(r['found'], pct=True)} | "
+            f"{_f(r['ssim'], 3)} ({_f(r['copy_ssim'], 3)}) | {_f(r.get('psnr_first'))} | "
+            f"{_f(r.get('rec_psnr'))} / {_f(r.get('rec_ssim'), 3)} | {_f(r['found'], pct=True)} | "
             f"{_f(r['active'], 1)} / {_f(r['objects'], 1)} | {_f(r['fg_iou'])} | {'yes' if met(r) else 'no'} |")
 
 

@@ -36,7 +36,11 @@ def test_build_and_presets():
         assert cfg.model.kind == "dvae"
         assert cfg.model.particles.n_particles == lp.model.particles.n_particles  # M as LPWM
         assert cfg.model.particles.feat_dim > lp.model.particles.feat_dim  # larger latent
-        assert cfg.model.world == lp.model.world  # the same context / dynamics transformers
+        # the same context / dynamics transformers; a residual prior is predict_delta for patches
+        w = lp.model.world
+        assert cfg.model.world == dataclasses.replace(
+            w, prior_residual=False, predict_delta=w.predict_delta or w.prior_residual)
+        assert cfg.train == lp.train or name == "dvae-tiny"  # dvae-tiny: no transparency warm-up
         assert isinstance(build_model(cfg.model), DVAEWorldModel)
     with pytest.raises(ValueError, match="model.kind"):
         build_model(dataclasses.replace(dvae_config(), kind="vqvae"))
@@ -51,6 +55,10 @@ def test_config_errors_name_the_option():
         check_dvae_config(dataclasses.replace(p, bg_ch_mult=(1, 2)))
     with pytest.raises(ConfigError, match="n_particles=8"):
         check_dvae_config(dataclasses.replace(p, n_particles=8))
+    m = dvae_config()
+    m.world.prior_residual = True  # a particle option, refused rather than ignored
+    with pytest.raises(ConfigError, match="prior_residual.*predict_delta"):
+        m.validate("model")
 
 
 @torch.no_grad()

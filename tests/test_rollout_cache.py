@@ -165,3 +165,10 @@ def test_context_with_actions_does_not_use_the_modulation_cache():
     with torch.no_grad():
         ctx(state, actions=torch.randn(2, 3, 3), mod_cache=mc)
     assert not mc.entries
+
+
+@pytest.mark.parametrize("mode", ["policy", "latent_action"])
+def test_residual_prior(mode):
+    _compare(_model(prior_residual=True), 2, 6, mode, actions=None, lang=None, goal=None)
+    _compare(_model(prior_residual=True, predict_delta=True), 4, 3, mode, actions=None, lang=None,
+             goal=None)

@@ -40,3 +40,27 @@ def test_met_needs_both_metrics_above_copy_last_and_nine_tenths_found(ttq):
                            "cpu_min": 16.0, "val_elbo": 6.2, "active": 4.8, "objects": 3.9,
                            "fg_iou": 0.43})
     assert line.startswith("| sprites | 32 | 700 |") and "90%" in line and line.endswith("| yes |")
+
+
+def test_reconstruction_scores_are_those_of_the_predicted_frames(ttq, tmp_path):
+    """The ceiling column: encode and render frames cond..cond+pred-1 of each test clip, scored
+    by hand (numpy PSNR) against the same frames."""
+    import numpy as np
+    import torch
+    from test_eval import load_micro, make_micro_run, split_clips
+
+    from lpwm.data.generators.balls import tiny_dataset
+
+    data = tiny_dataset(tmp_path / "data", episodes=6, frames=12, image_size=32, seed=3,
+                        split_fracs=(0.5, 0.0, 0.5))
+    model, _ = load_micro(make_micro_run(tmp_path / "run"))
+    p, s = ttq.reconstruction_scores(model, data, eval_episodes=0, cond=2, pred=10)
+    x = split_clips(data, 12)[:, 2:12]
+    with torch.no_grad():
+        enc = model.encode(x, deterministic=True)
+        rec = model.to_rgb(model.decode_selected(enc.state, enc.render_idx).rec)
+    a, b = rec.flatten(0, 1).numpy(), x.flatten(0, 1).numpy()
+    mse = ((np.clip(a, 0, 1) - b) ** 2).reshape(len(a), -1).mean(1)
+    assert p == pytest.approx(float((10 * np.log10(1 / (mse + 1e-8))).mean()), abs=1e-3)
+    assert 0 < s < 1
+    assert ttq.reconstruction_scores(object(), data, 0) == (None, None)  # no particles: no ceiling

@@ -489,10 +489,11 @@ def test_static_loss_has_no_dynamics_or_context_terms():
     assert any(p.grad is not None and p.grad.any() for p in model.decoder.parameters())
 
 
-def test_static_dynamics_learn_on_detached_posteriors():
+@pytest.mark.parametrize("preset", ["tiny", "dvae-tiny"])
+def test_static_dynamics_learn_on_detached_posteriors(preset):
     """loss.dyn_detached (train.static_dynamics): the static terms are those of n_s = T + 1
     exactly, the dynamics and context KLs run on every transition, and their gradient reaches
-    the dynamics and context modules but not the particle encoder."""
+    the dynamics and context modules but not the encoder (particles, or the DVAE's patches)."""
     from dataclasses import replace
 
     from lpwm.models import build_model
@@ -500,7 +501,7 @@ def test_static_dynamics_learn_on_detached_posteriors():
     from lpwm.types import Batch
 
     torch.manual_seed(0)
-    cfg = get_preset("tiny")
+    cfg = get_preset(preset)
     model = build_model(cfg.model)
     frames = torch.randint(0, 255, (2, cfg.model.world.horizon + 1, 1, 32, 32, 3), dtype=torch.uint8)
     static = replace(cfg.loss, n_static_frames=cfg.model.world.horizon + 1)
@@ -510,7 +511,8 @@ def test_static_dynamics_learn_on_detached_posteriors():
     torch.manual_seed(1)
     loss_b, logs_b = model.compute_loss(Batch(frames=frames), both)
     for k in ("kl", "loss_rec", "loss_obj_reg"):
-        assert float(logs_s[k]) == float(logs_b[k]), k
+        if k in logs_s:  # the DVAE has no transparency regulariser
+            assert float(logs_s[k]) == float(logs_b[k]), k
     assert logs_b["kl_dyn"] > 0 and logs_b["loss_kl_context"] > 0
     # only the dynamics and context part of the loss, through its gradient
     model.zero_grad()

@@ -147,6 +147,11 @@ class WorldConfig:
     # "adaln" (reference) or "additive" positional embeddings (ablation)
     pos_embed: str = "adaln"
     predict_delta: bool = False
+    # the dynamics predicts position, scale, depth, features and background as the previous
+    # frame's value plus a change, its heads starting at zero ("nothing moves" before
+    # training; the transparency stays absolute); not in the reference, whose prior is
+    # absolute (position = patch origin + tanh(raw))
+    prior_residual: bool = False
     action_dim: int = 0  # 0 = no action conditioning
     language_dim: int = 0  # 0 = no language conditioning
     language_max_len: int = 32
@@ -201,6 +206,9 @@ class ModelConfig:
         _choice(self, prefix, "kind", list(MODEL_KINDS))
         self.particles.validate(prefix + ".particles")
         self.world.validate(prefix + ".world")
+        if self.kind == "dvae" and self.world.prior_residual:
+            raise ConfigError(f"{prefix}.world.prior_residual=true is for particles; the DVAE's "
+                              f"patch prior is made residual by {prefix}.world.predict_delta")
 
     @property
     def is_dynamic(self) -> bool:

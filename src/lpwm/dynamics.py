@@ -97,6 +97,17 @@ class DynamicsHeads(nn.Module):
                 head[-1].bias[:2].fill_(mu_bias)
                 head[-1].bias[2:].fill_(lv_bias)
 
+    @torch.no_grad()
+    def zero_changes(self) -> None:
+        """Zero the mean outputs of the attribute heads (``prior_residual``: the untrained prior
+        then predicts no change); the log-variances and the transparency head keep their
+        initialisation."""
+        for last in (self.offset_xy_head[-1], self.scale_xy_head[-1], self.depth_head[-1],
+                     self.features_head[-1], self.bg_features_head):
+            n_mu = last.out_features // 2
+            last.weight[:n_mu].zero_()
+            last.bias[:n_mu].zero_()
+
 
 class LatentDynamicsBase(nn.Module):
     """The dynamics backbone on any per-view tokens: AdaLN condition from the latent actions,
@@ -178,6 +189,7 @@ class DynamicsModule(LatentDynamicsBase):
         d = world.dim
         self.n_particles, self.max_delta = m, max_delta
         self.predict_delta = world.predict_delta
+        self.prior_residual = world.prior_residual
         self.log_r_min = math.log(particles.obj_on_min)
         self.log_r_max = math.log(particles.obj_on_max)
         self.register_buffer("particles_anchor",
@@ -191,6 +203,8 @@ class DynamicsModule(LatentDynamicsBase):
         self.bg_embedding = nn.Parameter(std * torch.randn(1, d))
         self.heads = DynamicsHeads(d, d, particles.feat_dim, particles.bg_feat_dim,
                                    particles.anchor_s)
+        if self.prior_residual:
+            self.heads.zero_changes()
 
     def particle_tokens(self, state: ParticleState) -> torch.Tensor:
         """Per-view tokens [B*V, T, M+1, D] (background last); shapes as in `forward`."""
@@ -205,21 +219,32 @@ class DynamicsModule(LatentDynamicsBase):
         embedding is added by the transformer). Shapes as in `forward`."""
         return self.condition(self.particle_tokens(state), z_context)
 
-    def decode(self, h: torch.Tensor, pos: Optional[torch.Tensor] = None) -> DynamicsOut:
-        """Heads on transformer outputs h [B*V, T, M+1, D] (views split). ``pos`` (the input
-        positions [B*V, T, M, 2]) is needed only with ``predict_delta``."""
+    def decode(self, h: torch.Tensor, prev: Optional[ParticleState] = None) -> DynamicsOut:
+        """Heads on transformer outputs h [B*V, T, M+1, D] (views split). ``prev``, the input
+        frames' particles (state [B*V, T, ...] aligned with h), is needed only with
+        ``predict_delta`` (its positions) or ``prior_residual`` (every attribute)."""
         fg, bgt = h[:, :, :self.n_particles], h[:, :, self.n_particles]
         hd = self.heads
         pos_mu, pos_logvar = hd.offset_xy_head(fg).chunk(2, dim=-1)
-        pos_mu = self.particles_anchor + self.max_delta * torch.tanh(pos_mu)
-        if self.predict_delta:
-            pos_mu = pos + pos_mu
         scale_mu, scale_logvar = hd.scale_xy_head(fg).chunk(2, dim=-1)
-        a, b = beta_from_logit(hd.obj_on_head(fg).squeeze(-1), self.log_r_min, self.log_r_max)
+        on_logit = hd.obj_on_head(fg).squeeze(-1)
         depth_mu, depth_logvar = hd.depth_head(fg).chunk(2, dim=-1)
         feat_mu, feat_logvar = hd.features_head(fg).chunk(2, dim=-1)
         bg_mu, bg_logvar = hd.bg_features_head(hd.bg_backbone(bgt)).chunk(2, dim=-1)
-        return DynamicsOut(pos_mu, pos_logvar, scale_mu + self.scale_anchor, scale_logvar,
+        if self.prior_residual:
+            # each attribute is the previous frame's plus a change (the heads start at zero);
+            # the transparency stays absolute: a Beta prior as confident as the previous frame
+            # makes the dynamics KL explode early in training (measured)
+            pos_mu = prev.pos + self.max_delta * torch.tanh(pos_mu)
+            scale_mu, depth_mu = prev.scale + scale_mu, prev.depth + depth_mu
+            feat_mu, bg_mu = prev.feat + feat_mu, prev.bg + bg_mu
+        else:
+            pos_mu = self.particles_anchor + self.max_delta * torch.tanh(pos_mu)
+            if self.predict_delta:
+                pos_mu = prev.pos + pos_mu
+            scale_mu = scale_mu + self.scale_anchor
+        a, b = beta_from_logit(on_logit, self.log_r_min, self.log_r_max)
+        return DynamicsOut(pos_mu, pos_logvar, scale_mu, scale_logvar,
                            depth_mu, depth_logvar, a, b, feat_mu, feat_logvar, bg_mu, bg_logvar)
 
     def forward(self, state: ParticleState, z_context: torch.Tensor,
@@ -234,7 +259,7 @@ class DynamicsModule(LatentDynamicsBase):
         ``forward(...).last()``; rollouts past the window).
         """
         h = self.backbone(self.particle_tokens(state), z_context, cache, last_only)
-        return self.decode(h, state.pos[:, -1:] if last_only else state.pos)
+        return self.decode(h, state[:, -1:] if last_only else state)
 
     def step(self, state: ParticleState, z_context: torch.Tensor, cache: KVCache) -> DynamicsOut:
         """`forward` for one new frame (state [B*V, 1, ...]) after the frames held in `cache`
@@ -242,4 +267,4 @@ class DynamicsModule(LatentDynamicsBase):
         `forward` over all frames. When the window slides, rebuild the cache with
         `forward(..., cache=KVCache())` on the new window (the temporal embedding is absolute)."""
         return self.decode(self.backbone_step(self.particle_tokens(state), z_context, cache),
-                           state.pos)
+                           state)

@@ -204,10 +204,10 @@ def _generate_cached(model, gt: ParticleState, cond, n_total, mode, deterministi
             if j not in dyn_in.tokens:
                 dyn_in.add(j, hist[:, j:j + 1], z_ctx[:, j:j + 1])
         if lo == dyn_lo and dyn_cache.length == n - lo:
-            d = dyn_in.run(n, n + 1, dyn_cache, hist.pos[:, n:n + 1])
+            d = dyn_in.run(n, n + 1, dyn_cache, hist[:, n:n + 1])
         else:  # only the prior after the newest frame is read
             dyn_cache, dyn_lo = KVCache(), lo
-            d = dyn_in.run(lo, n + 1, dyn_cache if keep else None, hist.pos[:, n:n + 1],
+            d = dyn_in.run(lo, n + 1, dyn_cache if keep else None, hist[:, n:n + 1],
                            last_only=True)
         hist[:, n + 1] = d.mean()[:, 0]
     return hist, z_ctx
@@ -235,10 +235,11 @@ class _DynamicsFrames:
         for old in [k for k in self.tokens if k <= n - self.window]:
             del self.tokens[old], self.latents[old], self.mods[old]
 
-    def run(self, lo: int, hi: int, cache: Optional[KVCache], pos: torch.Tensor,
+    def run(self, lo: int, hi: int, cache: Optional[KVCache], last: ParticleState,
             last_only: bool = False):
         """The dynamics on frames [lo, hi) (one frame after a filled `cache`): `DynamicsOut`.
-        pos: positions of the last frame [B*V, 1, M, 2] (for ``predict_delta``)."""
+        last: the particles of the last frame [B*V, 1, ...] (for ``predict_delta`` and
+        ``prior_residual``)."""
         dyn = self.dyn
         start = cache.length if cache is not None else 0
         span = range(lo, hi)
@@ -248,7 +249,7 @@ class _DynamicsFrames:
         mods = Modulations.cat([self.mods[j] for j in span])
         mods = mods + dyn.transformer.position_modulations(start, hi - lo)
         h = dyn.backbone_mods(x, mods, cache, last_only=last_only)
-        return dyn.decode(h if last_only or hi - lo == 1 else h[:, -1:], pos)
+        return dyn.decode(h if last_only or hi - lo == 1 else h[:, -1:], last)
 
 
 def _gt_windows(model, gt: ParticleState, starts, actions, lang, goal_proj,

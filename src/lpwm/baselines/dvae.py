@@ -202,16 +202,21 @@ class DVAEWorldModel(nn.Module):
 
     # ------------------------------------------------------------------ training
     def forward(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None, lang=None,
-                goal: Optional[torch.Tensor] = None, deterministic: bool = False) -> DVAEOutput:
+                goal: Optional[torch.Tensor] = None, deterministic: bool = False,
+                detach_dynamics: bool = False) -> DVAEOutput:
         """x [B, F, C, H, W] (views folded into B, view inner); actions [B, F, A]; lang
-        [B, K, E] or `TextTokens`; goal [B, C, H, W]."""
+        [B, K, E] or `TextTokens`; goal [B, C, H, W]. detach_dynamics: the context and
+        dynamics read detached patch latents (as `lpwm.world_model.WorldModel.forward`)."""
         post = self.encode(x, deterministic)
         rec = self.decode(post.z)
         goal_proj = self.goal_projection(goal) if goal is not None else None
-        ctx = self.context(post.z, actions=actions, lang=lang, goal_proj=goal_proj)
+        z = post.z.detach() if detach_dynamics else post.z
+        if detach_dynamics and goal_proj is not None:
+            goal_proj = goal_proj.detach()
+        ctx = self.context(z, actions=actions, lang=lang, goal_proj=goal_proj)
         z_ctx = sample_gauss(ctx.post_mu, ctx.post_logvar, deterministic)
         t = x.shape[1] - 1
-        dyn = self.dynamics(post.z[:, :t], z_ctx[:, 1:])
+        dyn = self.dynamics(z[:, :t], z_ctx[:, 1:])
         return DVAEOutput(post, rec, ctx, dyn, z_ctx, goal_proj)
 
     def compute_loss(self, batch, loss_cfg: LossConfig, warmup: bool = False,
@@ -227,7 +232,7 @@ class DVAEWorldModel(nn.Module):
         if valid is not None and v > 1:
             valid = valid.repeat_interleave(v, 0)
         out = self(inp.clip, actions=inp.actions, lang=inp.lang, goal=inp.goal,
-                   deterministic=deterministic)
+                   deterministic=deterministic, detach_dynamics=loss_cfg.dyn_detached)
         loss, logs = dvae_elbo(out, inp.clip, loss_cfg, warmup=warmup, valid=valid,
                                perceptual=self.perceptual(loss_cfg))
         return loss, {k: float(val) for k, val in logs.items()}
@@ -283,7 +288,9 @@ def dvae_elbo(out: DVAEOutput, x: torch.Tensor, cfg: LossConfig, warmup: bool = 
     Frame split, validity weighting and scalings follow `lpwm.objective.elbo`: the first
     ``n_static_frames`` (warmup: F-2) frames are static, the rest dynamic; with ``valid``
     [B, F] and ``use_done_mask`` padded frames get zero weight; the total is multiplied by 0.1
-    ('mse') or 0.01 ('vgg') and by 1/F (without a mask).
+    ('mse') or 0.01 ('vgg') and by 1/F (without a mask). With ``dyn_detached`` (the trainer's
+    `train.static_dynamics`) the dynamics and context KL also run on frames 1..F-1, against
+    detached posteriors, as in `lpwm.objective.elbo`.
     """
     b, f = x.shape[:2]
     n_s = min(cfg.n_static_frames if not warmup else max(f - 2, 1), f)
@@ -301,10 +308,13 @@ def dvae_elbo(out: DVAEOutput, x: torch.Tensor, cfg: LossConfig, warmup: bool = 
     zeros = torch.zeros_like(post.mu[:, :n_s])
     kl = frames_sum(kl_gauss(post.mu[:, :n_s], post.logvar[:, :n_s], zeros, zeros), slice(0, n_s))
     kl_dyn = kl_ctx = x.new_zeros(())
-    if n_s < f:
-        sl, dl = slice(n_s, f), slice(n_s - 1, f - 1)
+    detach = cfg.dyn_detached and f > 1
+    if n_s < f or detach:
+        n_d = 1 if detach else n_s
+        sl, dl = slice(n_d, f), slice(n_d - 1, f - 1)
         d, ctx = out.dyn, out.ctx
-        kl_dyn = frames_sum(kl_gauss(post.mu[:, sl], post.logvar[:, sl], d.mu[:, dl], d.logvar[:, dl]), sl)
+        mu_q, lv_q = (post.mu.detach(), post.logvar.detach()) if detach else (post.mu, post.logvar)
+        kl_dyn = frames_sum(kl_gauss(mu_q[:, sl], lv_q[:, sl], d.mu[:, dl], d.logvar[:, dl]), sl)
         kl_ctx = frames_sum(kl_gauss(ctx.post_mu[:, sl], ctx.post_logvar[:, sl],
                                      ctx.prior_mu[:, dl], ctx.prior_logvar[:, dl]), sl)
     scale = 0.1 if cfg.recon == "mse" else 0.01

@@ -21,7 +21,8 @@ def _tiny() -> LpwmConfig:
     """Trains on a 2-core CPU in minutes (docs/training.md, "The default recipe"): 32x32 frames,
     M = 64 proposals (4x4 patches) of which the L = 8 most certain are rendered, 8-px glimpses,
     shallow glimpse and background decoders (one upsampling level each, 16-d background
-    latent), D = 64, T = 4 (clips of 5 frames); trained with a static stage of 350 steps, a
+    latent), D = 64, T = 4 (clips of 5 frames), a residual dynamics prior; trained with a
+    static stage of 350 steps (during which the dynamics learns on detached particles), a
     transparency warm-up of 100 and PyTorch's default initialisation. Pair it with
     `lpwm data make sprites --size 32` or any other 32x32 data."""
     p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=8, anchor_s=0.25,
@@ -29,12 +30,14 @@ def _tiny() -> LpwmConfig:
                        obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16, bg_res_from_fc=16,
                        mlp_hidden_dim=128, obj_ch_mult=(1, 2), obj_ch_mult_prior=(1,),
                        bg_ch_mult=(1, 2), init="torch")
-    w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2)
+    w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2,
+                    prior_residual=True)
     return LpwmConfig(model=ModelConfig(particles=p, world=w),
                       loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08),
                       data=DataConfig(batch_size=8),
                       train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200,
-                                        static_steps=350, transparency_warmup=100))
+                                        static_steps=350, static_dynamics=True,
+                                        transparency_warmup=100))
 
 
 def _tiny_v1() -> LpwmConfig:
@@ -132,6 +135,8 @@ def _dvae_from(base: typing.Callable[[], LpwmConfig], feat_dim: int, base_ch: in
     cfg = base()
     p = cfg.model.particles
     cfg.model.kind = "dvae"
+    if cfg.model.world.prior_residual:  # the patch prior's residual form is predict_delta
+        cfg.model.world.prior_residual, cfg.model.world.predict_delta = False, True
     p.feat_dim, p.bg_base_ch, p.bg_ch_mult = feat_dim, base_ch, tuple(ch_mult)
     p.n_particles = (p.image_size // p.patch_size) ** 2
     check_dvae_config(p)
