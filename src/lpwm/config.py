@@ -149,8 +149,8 @@ class WorldConfig:
     predict_delta: bool = False
     # the dynamics predicts position, scale, depth, features and background as the previous
     # frame's value plus a change, its heads starting at zero ("nothing moves" before
-    # training; the transparency stays absolute); not in the reference, whose prior is
-    # absolute (position = patch origin + tanh(raw))
+    # training; the transparency stays absolute; predict_delta then adds nothing); not in the
+    # reference, whose prior is absolute (position = patch origin + tanh(raw))
     prior_residual: bool = False
     action_dim: int = 0  # 0 = no action conditioning
     language_dim: int = 0  # 0 = no language conditioning

@@ -9,7 +9,6 @@ times 1/(T+1).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from typing import Optional
@@ -72,11 +71,13 @@ def reconstruction_error(x: torch.Tensor, rec: torch.Tensor, cfg: LossConfig,
     return sse
 
 
-def _detached(record):
-    """A copy of a dataclass of tensors with every tensor field detached."""
-    return dataclasses.replace(record, **{
-        f.name: getattr(record, f.name).detach() for f in dataclasses.fields(record)
-        if isinstance(getattr(record, f.name), torch.Tensor)})
+def dynamic_frames(n_s: int, f: int, detached: bool) -> Optional[tuple[slice, slice]]:
+    """The frames of the dynamics and context KL terms for clips of f frames whose first n_s
+    are static: (posterior frames, prior indices), frames n..f-1 against the priors n-1..f-2,
+    from n = n_s, or from n = 1 with ``loss.dyn_detached`` (which pairs them with detached
+    posteriors); None when there is no such term."""
+    n = 1 if detached and f > 1 else n_s
+    return (slice(n, f), slice(n - 1, f - 1)) if n < f else None
 
 
 def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bool = False,
@@ -146,14 +147,12 @@ def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bo
     kl_dyn = kl_ctx = x.new_zeros(())
     # with cfg.dyn_detached (the static stage of training) the dynamics and context learn on
     # frames 1..T against detached posteriors while the static ELBO holds for every frame
-    detach = dynamic and cfg.dyn_detached and f > 1
-    if dynamic and (n_s < f or detach):
+    frames = dynamic_frames(n_s, f, cfg.dyn_detached) if dynamic else None
+    if frames is not None:
         d, ctx = out.dyn, out.ctx
-        n_d = 1 if detach else n_s
-        sl = slice(n_d, f)  # posterior frames n_d..T against dyn index n_d-1..T-1
-        dl = slice(n_d - 1, f - 1)
-        if detach:
-            enc = _detached(enc)
+        sl, dl = frames
+        if cfg.dyn_detached:
+            enc = enc.map(torch.Tensor.detach)
         wt = enc.z_transp[:, sl]
 
         def dyn_sum(t: torch.Tensor) -> torch.Tensor:  # [B, T', ...] -> scalar / B

@@ -44,7 +44,7 @@ from lpwm.dynamics import LatentDynamicsBase
 from lpwm.nn.cnn import CNNDecoder, CNNEncoder
 from lpwm.nn.layers import mlp2, norm_mlp
 from lpwm.nn.transformer import KVCache
-from lpwm.objective import _frame_weights, kl_gauss, reconstruction_error
+from lpwm.objective import _frame_weights, dynamic_frames, kl_gauss, reconstruction_error
 from lpwm.rollout import rollout_lengths
 from lpwm.utils import sample_gauss
 from lpwm.world_model import WorldModel
@@ -308,12 +308,13 @@ def dvae_elbo(out: DVAEOutput, x: torch.Tensor, cfg: LossConfig, warmup: bool = 
     zeros = torch.zeros_like(post.mu[:, :n_s])
     kl = frames_sum(kl_gauss(post.mu[:, :n_s], post.logvar[:, :n_s], zeros, zeros), slice(0, n_s))
     kl_dyn = kl_ctx = x.new_zeros(())
-    detach = cfg.dyn_detached and f > 1
-    if n_s < f or detach:
-        n_d = 1 if detach else n_s
-        sl, dl = slice(n_d, f), slice(n_d - 1, f - 1)
+    frames = dynamic_frames(n_s, f, cfg.dyn_detached)
+    if frames is not None:
+        sl, dl = frames
         d, ctx = out.dyn, out.ctx
-        mu_q, lv_q = (post.mu.detach(), post.logvar.detach()) if detach else (post.mu, post.logvar)
+        mu_q, lv_q = post.mu, post.logvar
+        if cfg.dyn_detached:
+            mu_q, lv_q = mu_q.detach(), lv_q.detach()
         kl_dyn = frames_sum(kl_gauss(mu_q[:, sl], lv_q[:, sl], d.mu[:, dl], d.logvar[:, dl]), sl)
         kl_ctx = frames_sum(kl_gauss(ctx.post_mu[:, sl], ctx.post_logvar[:, sl],
                                      ctx.prior_mu[:, dl], ctx.prior_logvar[:, dl]), sl)
