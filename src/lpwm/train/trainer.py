@@ -29,7 +29,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,9 +40,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
-from lpwm.config import ConfigError, LossConfig, LpwmConfig, TrainConfig
+from lpwm.config import ConfigError, LossConfig, LpwmConfig
 from lpwm.particles.spatial import set_cnn_memory
-from lpwm.perf import native_bf16, retain_freed_memory
+from lpwm.perf import retain_freed_memory
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import (
     CheckpointError,
@@ -53,6 +53,12 @@ from lpwm.train.checkpoint import (
     resume_fields,
 )
 from lpwm.train.monitor import HealthWatch, RunMonitor, image_grid
+from lpwm.train.recipe import (
+    cnn_memory_mode,
+    loss_config_at,
+    transparency_head,
+    uses_bf16,
+)
 from lpwm.train.rundir import RunDirError, check_run_dir, write_run_dir
 from lpwm.train.stream import BatchStream
 
@@ -62,28 +68,6 @@ _NO_STEP = 2 ** 62
 # magnitude grew by more than these factors since the previous good checkpoint (or the start).
 _GOOD_RMS_GROWTH = 10.0
 _GOOD_MAX_GROWTH = 100.0
-
-
-def _uses_bf16(tc: TrainConfig, device: torch.device, notes: list[str]) -> bool:
-    """Whether the loss runs under bf16 autocast: always with `train.bf16`, with `train.fast`
-    where the device runs bf16 natively (as `lpwm.perf.fast_dtype`); a note says what was chosen
-    when the device has no native bf16."""
-    native = native_bf16(device)
-    if tc.bf16 and not native:
-        notes.append(f"train.bf16: {device} has no native bf16, so bf16 is emulated and slower "
-                     "than float32 (train.fast=true runs float32 there)")
-    if tc.fast and not tc.bf16 and not native:
-        notes.append(f"train.fast: {device} has no native bf16, so fast mode trains in float32")
-    return bool(tc.bf16 or (tc.fast and native))
-
-
-def cnn_memory_mode(tc: TrainConfig) -> str:
-    """The particle CNNs' memory mode of a run: `train.cnn_memory`, where "auto" is "keep" in
-    fast mode (the fastest; the gradients are bit-identical in every mode) and "lean"
-    otherwise (a third of the CNN activations, for some more time per step)."""
-    if tc.cnn_memory != "auto":
-        return tc.cnn_memory
-    return "keep" if tc.fast else "lean"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -156,21 +140,6 @@ def _build_model(cfg: LpwmConfig) -> nn.Module:
     return build_model(cfg.model)
 
 
-def transparency_head(model: nn.Module) -> list[nn.Parameter]:
-    """The parameters of the final layer of the particle encoder's transparency head
-    (`encoder.particle_attribute_enc.obj_on_head[2]`), held back by `train.transparency_warmup`."""
-    try:
-        layer = model.encoder.particle_attribute_enc.obj_on_head[2]
-    except (AttributeError, IndexError, TypeError):
-        raise ConfigError(f"train.transparency_warmup > 0 needs a particle model "
-                          f"(encoder.particle_attribute_enc.obj_on_head[2]); "
-                          f"{type(model).__name__} has none") from None
-    params = [p for p in layer.parameters() if p.requires_grad]
-    if not params:
-        raise ConfigError("train.transparency_warmup > 0: the transparency head has no trainable parameters")
-    return params
-
-
 def _as_float(v: Any) -> float:
     return float(v.detach().float().item()) if isinstance(v, torch.Tensor) else float(v)
 
@@ -227,7 +196,7 @@ class Trainer:
         train_data, self.val_data, self.collate_fn = self._datasets(train_data, val_data,
                                                                     collate_fn, notes)
         self._cuda = self.device.type == "cuda"
-        self._bf16 = _uses_bf16(tc, self.device, notes)
+        self._bf16 = uses_bf16(tc, self.device, notes)
         if tc.retain_freed_memory and self.device.type == "cpu":
             retain_freed_memory(True)  # for the whole process: the trainer owns it
         set_cnn_memory(self.model, cnn_memory_mode(tc))
@@ -540,20 +509,8 @@ class Trainer:
         return mean, {k: v / accum for k, v in logs_sum.items()}
 
     def _loss_cfg_at(self, step: int) -> LossConfig:
-        """The loss config of optimizer step `step` (0-based). During `train.static_steps` every
-        frame of a clip gets the static ELBO (n_static_frames = T + 1: a single-frame DLP stage,
-        no dynamics or context loss unless `train.static_dynamics`, which trains them on
-        detached posteriors); during `train.context_kl_warmup` the context KL's scale
-        rises in ten equal stages (few distinct values, for compile)."""
-        tc, cfg = self.cfg.train, self.cfg.loss
-        if step < tc.static_steps:
-            cfg = replace(cfg, n_static_frames=self.cfg.model.world.horizon + 1,
-                          dyn_detached=tc.static_dynamics)
-        warm = tc.context_kl_warmup
-        if step < warm:
-            stage = math.floor(10 * step / warm) / 10
-            cfg = replace(cfg, ctx_kl_scale=cfg.ctx_kl_scale * stage)
-        return cfg
+        """The loss config of optimizer step `step` (`lpwm.train.recipe.loss_config_at`)."""
+        return loss_config_at(self.cfg, step)
 
     def _reset_window(self) -> None:
         self._win_losses: list[torch.Tensor] = []

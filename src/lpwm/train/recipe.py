@@ -1,0 +1,70 @@
+"""The training recipe's per-run and per-step choices, apart from the training loop
+(`lpwm.train.trainer`): the precision of the loss (`train.bf16`, `train.fast`), what the
+particle CNNs keep for backward (`train.cnn_memory`), the loss config of each step (the static
+stage, `train.static_dynamics`, the context KL warm-up) and the transparency head that
+`train.transparency_warmup` holds back (docs/training.md).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+from torch import nn
+
+from lpwm.config import ConfigError, LossConfig, LpwmConfig, TrainConfig
+from lpwm.perf import native_bf16
+
+
+def uses_bf16(tc: TrainConfig, device: torch.device, notes: list[str]) -> bool:
+    """Whether the loss runs under bf16 autocast: always with `train.bf16`, with `train.fast`
+    where the device runs bf16 natively (as `lpwm.perf.fast_dtype`); a note says what was chosen
+    when the device has no native bf16."""
+    native = native_bf16(device)
+    if tc.bf16 and not native:
+        notes.append(f"train.bf16: {device} has no native bf16, so bf16 is emulated and slower "
+                     "than float32 (train.fast=true runs float32 there)")
+    if tc.fast and not tc.bf16 and not native:
+        notes.append(f"train.fast: {device} has no native bf16, so fast mode trains in float32")
+    return bool(tc.bf16 or (tc.fast and native))
+
+
+def cnn_memory_mode(tc: TrainConfig) -> str:
+    """The particle CNNs' memory mode of a run: `train.cnn_memory`, where "auto" is "keep" in
+    fast mode (the fastest; the gradients are bit-identical in every mode) and "lean"
+    otherwise (a third of the CNN activations, for some more time per step)."""
+    if tc.cnn_memory != "auto":
+        return tc.cnn_memory
+    return "keep" if tc.fast else "lean"
+
+
+def transparency_head(model: nn.Module) -> list[nn.Parameter]:
+    """The parameters of the final layer of the particle encoder's transparency head
+    (`encoder.particle_attribute_enc.obj_on_head[2]`), held back by `train.transparency_warmup`."""
+    try:
+        layer = model.encoder.particle_attribute_enc.obj_on_head[2]
+    except (AttributeError, IndexError, TypeError):
+        raise ConfigError(f"train.transparency_warmup > 0 needs a particle model "
+                          f"(encoder.particle_attribute_enc.obj_on_head[2]); "
+                          f"{type(model).__name__} has none") from None
+    params = [p for p in layer.parameters() if p.requires_grad]
+    if not params:
+        raise ConfigError("train.transparency_warmup > 0: the transparency head has no trainable parameters")
+    return params
+
+
+def loss_config_at(cfg: LpwmConfig, step: int) -> LossConfig:
+    """The loss config of optimizer step `step` (0-based). During `train.static_steps` every
+    frame of a clip gets the static ELBO (n_static_frames = T + 1: a single-frame DLP stage, no
+    dynamics or context loss unless `train.static_dynamics`, which trains them on detached
+    posteriors); during `train.context_kl_warmup` the context KL's scale rises in ten equal
+    stages (few distinct values, for compile)."""
+    tc, loss = cfg.train, cfg.loss
+    if step < tc.static_steps:
+        loss = replace(loss, n_static_frames=cfg.model.world.horizon + 1,
+                       dyn_detached=tc.static_dynamics)
+    warm = tc.context_kl_warmup
+    if step < warm:
+        stage = math.floor(10 * step / warm) / 10
+        loss = replace(loss, ctx_kl_scale=loss.ctx_kl_scale * stage)
+    return loss

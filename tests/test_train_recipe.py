@@ -1,0 +1,269 @@
+"""The training recipe in the trainer (`lpwm.train.recipe`): the transparency and context-KL
+warm-ups, the static stage and `train.static_dynamics`, the context KL's scale, fast mode and
+bf16, the CPU allocator setting, torch.compile and the particle CNNs' memory mode, on the
+stand-in model of tests/train_standin.py and the real presets."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from torch import nn
+from train_standin import (
+    StandInModel,
+    make_trainer,
+    standin_config,
+)
+
+from lpwm.config import ConfigError
+
+torch.set_num_threads(1)
+
+
+class _StandInWithTransparency(StandInModel):
+    """The stand-in with a particle-model-like transparency head whose output joins the loss."""
+
+    def __init__(self):
+        super().__init__()
+        self.encoder = nn.Module()
+        self.encoder.particle_attribute_enc = nn.Module()
+        self.encoder.particle_attribute_enc.obj_on_head = nn.Sequential(
+            nn.Linear(4, 4), nn.ReLU(), nn.Linear(4, 1, bias=False))
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        loss, logs = super().compute_loss(batch, loss_cfg, warmup)
+        head = self.encoder.particle_attribute_enc.obj_on_head
+        return loss + head(torch.ones(2, 4)).pow(2).mean() + 1.0, logs
+
+
+def test_transparency_warmup_holds_back_only_the_head_for_n_steps(tmp_path):
+    torch.manual_seed(0)
+    model = _StandInWithTransparency()
+    last = model.encoder.particle_attribute_enc.obj_on_head[2].weight
+    first = model.encoder.particle_attribute_enc.obj_on_head[0].weight
+    start_last, start_first = last.detach().clone(), first.detach().clone()
+    start_enc = model.enc.weight.detach().clone()
+    trainer = make_trainer(tmp_path / "a", standin_config(steps=3, transparency_warmup=3), model=model)
+    trainer.fit()
+    assert torch.equal(last.detach(), start_last)  # held back for all three steps
+    assert not torch.equal(first.detach(), start_first)  # the rest of the head trains
+    assert not torch.equal(model.enc.weight.detach(), start_enc)
+    assert last.requires_grad  # the option drops gradients, it does not freeze the parameter
+    resumed = make_trainer(tmp_path / "a", resume=True, model=model, steps=4)
+    resumed.fit()
+    assert not torch.equal(last.detach(), start_last)  # step 4: released
+    with pytest.raises(ConfigError, match="transparency_warmup must be >= 0"):
+        standin_config(transparency_warmup=-1)
+    with pytest.raises(ConfigError, match="needs a particle model"):
+        make_trainer(tmp_path / "b", standin_config(transparency_warmup=2))  # the plain stand-in
+
+
+# ------------------------------------------------------------------ train.context_kl_warmup
+
+
+class _StandInRecordingLossCfg(StandInModel):
+    """The stand-in that records the context KL scale of every loss call."""
+
+    def __init__(self):
+        super().__init__()
+        self.scales: list[float] = []
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        self.scales.append(loss_cfg.ctx_kl_scale)
+        return super().compute_loss(batch, loss_cfg, warmup)
+
+
+def test_context_kl_warmup_ramps_the_scale_in_ten_stages(tmp_path):
+    model = _StandInRecordingLossCfg()
+    cfg = standin_config(steps=12, context_kl_warmup=10)
+    cfg.loss.ctx_kl_scale = 0.5
+    make_trainer(tmp_path / "a", cfg, model=model).fit()
+    assert model.scales == pytest.approx([0.5 * k / 10 for k in range(10)] + [0.5, 0.5])
+    assert cfg.loss.ctx_kl_scale == 0.5  # the run's config is not changed
+    with pytest.raises(ConfigError, match="context_kl_warmup must be >= 0"):
+        standin_config(context_kl_warmup=-1)
+
+
+class _StandInRecordingStatic(StandInModel):
+    """The stand-in that records n_static_frames and ctx_kl_scale of every loss call."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen: list[tuple[int, float]] = []
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        self.seen.append((loss_cfg.n_static_frames, loss_cfg.ctx_kl_scale))
+        return super().compute_loss(batch, loss_cfg, warmup)
+
+
+def test_static_steps_give_every_frame_the_static_loss_first(tmp_path):
+    model = _StandInRecordingStatic()
+    cfg = standin_config(steps=6, static_steps=3, context_kl_warmup=5)
+    horizon = cfg.model.world.horizon
+    make_trainer(tmp_path / "a", cfg, model=model).fit()
+    statics = [n for n, _ in model.seen]
+    assert statics == [horizon + 1] * 3 + [cfg.loss.n_static_frames] * 3
+    # the context KL warm-up still counts from the start of the run
+    assert [s for _, s in model.seen] == pytest.approx([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
+    assert cfg.loss.n_static_frames == 1  # the run's config is not changed
+    with pytest.raises(ConfigError, match="static_steps must be >= 0"):
+        standin_config(static_steps=-1)
+
+
+def test_static_loss_has_no_dynamics_or_context_terms():
+    """n_static_frames = T + 1: every frame's static ELBO, no dynamics KL, no context KL."""
+    from dataclasses import replace
+
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
+    from lpwm.types import Batch
+
+    torch.manual_seed(0)
+    cfg = get_preset("tiny")
+    model = build_model(cfg.model)
+    frames = torch.randint(0, 255, (2, cfg.model.world.horizon + 1, 1, 32, 32, 3), dtype=torch.uint8)
+    static = replace(cfg.loss, n_static_frames=cfg.model.world.horizon + 1)
+    torch.manual_seed(1)
+    loss, logs = model.compute_loss(Batch(frames=frames), static)
+    assert logs["kl_dyn"] == 0.0 and logs["loss_kl_context"] == 0.0
+    loss.backward()
+    assert all(p.grad is None or not p.grad.any() for p in model.dynamics.parameters())
+    assert any(p.grad is not None and p.grad.any() for p in model.decoder.parameters())
+
+
+@pytest.mark.parametrize("preset", ["tiny", "dvae-tiny"])
+def test_static_dynamics_learn_on_detached_posteriors(preset):
+    """loss.dyn_detached (train.static_dynamics): the static terms are those of n_s = T + 1
+    exactly, the dynamics and context KLs run on every transition, and their gradient reaches
+    the dynamics and context modules but not the encoder (particles, or the DVAE's patches)."""
+    from dataclasses import replace
+
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
+    from lpwm.types import Batch
+
+    torch.manual_seed(0)
+    cfg = get_preset(preset)
+    model = build_model(cfg.model)
+    frames = torch.randint(0, 255, (2, cfg.model.world.horizon + 1, 1, 32, 32, 3), dtype=torch.uint8)
+    static = replace(cfg.loss, n_static_frames=cfg.model.world.horizon + 1)
+    both = replace(static, dyn_detached=True)
+    torch.manual_seed(1)
+    loss_s, logs_s = model.compute_loss(Batch(frames=frames), static)
+    torch.manual_seed(1)
+    loss_b, logs_b = model.compute_loss(Batch(frames=frames), both)
+    for k in ("kl", "loss_rec", "loss_obj_reg"):
+        if k in logs_s:  # the DVAE has no transparency regulariser
+            assert float(logs_s[k]) == float(logs_b[k]), k
+    assert logs_b["kl_dyn"] > 0 and logs_b["loss_kl_context"] > 0
+    # only the dynamics and context part of the loss, through its gradient
+    model.zero_grad()
+    (loss_b - loss_s).backward()
+    assert any(p.grad is not None and p.grad.any() for p in model.dynamics.parameters())
+    assert all(p.grad is None or not p.grad.any() for p in model.encoder.parameters())
+
+
+def test_ctx_kl_scale_weights_only_the_context_kl():
+    """loss = 0.1 * nu * (... + beta_dyn * (kl_dyn + ctx_kl_scale * kl_ctx) + ...)."""
+    from dataclasses import replace
+
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
+    from lpwm.types import Batch
+
+    cfg = get_preset("tiny")
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    size, window = cfg.model.particles.image_size, cfg.model.world.horizon + 1
+    batch = Batch(frames=torch.randint(0, 256, (2, window, 1, size, size, 3), dtype=torch.uint8))
+    losses = {}
+    for scale in (1.0, 0.0, 0.25):
+        torch.manual_seed(1)
+        with torch.no_grad():
+            loss, logs = model.compute_loss(batch, replace(cfg.loss, ctx_kl_scale=scale))
+        losses[scale] = (float(loss), float(logs["loss_kl_context"]))
+    kl_ctx = losses[1.0][1]
+    assert kl_ctx > 0 and all(v[1] == pytest.approx(kl_ctx) for v in losses.values())
+    per_unit = losses[1.0][0] - losses[0.0][0]  # the context KL's share of the loss at scale 1
+    assert per_unit > 0
+    assert losses[0.25][0] == pytest.approx(losses[0.0][0] + 0.25 * per_unit, rel=1e-5)
+
+
+class _StandInRecordingAutocast(StandInModel):
+    """The stand-in that records, per loss call, whether bf16 autocast was on."""
+
+    def __init__(self):
+        super().__init__()
+        self.autocast: list[bool] = []
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        on = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+        self.autocast.append(on)
+        return super().compute_loss(batch, loss_cfg, warmup)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_fast_mode_runs_bf16_only_where_native_and_bf16_forces_it(tmp_path, native, monkeypatch):
+    import lpwm.perf as perf
+    monkeypatch.setattr(perf, "cpu_flags", lambda: frozenset({"amx_bf16"} if native else {"avx2"}))
+    for name, train in (("fast", dict(fast=True)), ("bf16", dict(bf16=True)), ("fp32", {})):
+        model = _StandInRecordingAutocast()
+        trainer = make_trainer(tmp_path / name, standin_config(steps=2, **train), model=model)
+        trainer.fit()
+        expected = name == "bf16" or (name == "fast" and native)
+        assert model.autocast and all(on == expected for on in model.autocast), name
+        notes = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").open()]
+        emulated = [n for n in notes if "no native bf16" in json.dumps(n)]
+        assert bool(emulated) == (not native and name != "fp32"), name
+
+
+@pytest.mark.parametrize("retain", [True, False])
+def test_cpu_trainer_keeps_freed_memory_unless_told_not_to(tmp_path, retain, monkeypatch):
+    import lpwm.train.trainer as trainer_mod
+    calls = []
+    monkeypatch.setattr(trainer_mod, "retain_freed_memory", lambda on=True: calls.append(on))
+    make_trainer(tmp_path / "run", standin_config(steps=1, retain_freed_memory=retain))
+    assert calls == ([True] if retain else [])
+
+
+def test_compiled_loss_trains_like_the_eager_one(tmp_path, monkeypatch):
+    """train.compile wraps the loss in torch.compile (here with the aot_eager backend: dynamo's
+    trace and AOT autograd without inductor's C++ build) and trains to the eager weights."""
+    compiled = []
+    real_compile = torch.compile
+
+    def compile_aot_eager(fn, **kwargs):
+        compiled.append(fn)
+        return real_compile(fn, backend="aot_eager", **kwargs)
+
+    weights = {}
+    for name, on in (("eager", False), ("compiled", True)):
+        monkeypatch.setattr(torch, "compile", compile_aot_eager)
+        trainer = make_trainer(tmp_path / name, standin_config(steps=3, compile=on))
+        trainer.fit()
+        monkeypatch.undo()
+        weights[name] = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
+    assert len(compiled) == 1
+    torch.manual_seed(0)
+    init = StandInModel().state_dict()  # make_trainer's initial weights
+    assert not torch.equal(weights["compiled"]["enc.weight"], init["enc.weight"])
+    for k, v in weights["eager"].items():
+        torch.testing.assert_close(weights["compiled"][k], v, rtol=1e-5, atol=1e-6, msg=k)
+
+
+@pytest.mark.parametrize("train,mode", [({}, "lean"), ({"fast": True}, "keep"),
+                                        ({"fast": True, "cnn_memory": "recompute"}, "recompute"),
+                                        ({"cnn_memory": "keep"}, "keep")])
+def test_cnn_memory_mode_of_a_run(tmp_path, train, mode):
+    from lpwm.models import build_model
+    from lpwm.nn.cnn import CNNDecoder, CNNEncoder
+    from lpwm.particles.spatial import set_cnn_memory
+    from lpwm.presets import get_preset
+    cfg = standin_config(steps=1, **train)
+    model = build_model(get_preset("tiny").model)
+    set_cnn_memory(model, "keep" if mode != "keep" else "lean")  # the trainer must change it
+    make_trainer(tmp_path / "run", cfg, model=model)
+    stacks = [m for m in model.modules() if isinstance(m, (CNNEncoder, CNNDecoder))]
+    assert stacks and all(m.memory == mode for m in stacks)
+    with pytest.raises(ConfigError, match="cnn_memory"):
+        standin_config(cnn_memory="none")
