@@ -12,9 +12,11 @@ Each world: `lpwm data make WORLD --episodes 160 --frames 20 --size S` (kept in 
 reused), then `lpwm train --preset tiny|small` (`tiny-reference|small-reference` with
 --recipe reference) for --minutes of training time (or --steps), split into --points equal
 segments (the run is checkpointed and resumed exactly between them, and measured after each).
-Time is training time (the trainer's own clock, without the measurements); CPU time is
-reported beside it for loaded machines. The table is printed and every point is written to
---out (JSON).
+The presets' learning-rate decay (`train.lr_decay`) follows each segment's end, so every point
+is measured after a decay, as a run of that length would be, and the rate rises again after it:
+--points 1 gives the plain run of that budget. Time is training time (the trainer's own
+clock, without the measurements); CPU time is reported beside it for loaded machines. The table
+is printed and every point is written to --out (JSON).
 """
 from __future__ import annotations
 
@@ -52,7 +54,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=0,
                    help="train for this many optimizer steps instead of --minutes (for a loaded "
                         "machine: the table then gives the CPU time those steps took)")
-    p.add_argument("--points", type=int, default=4, help="measurements per world")
+    p.add_argument("--points", type=int, default=4,
+                   help="measurements per world (with train.lr_decay each segment ends with a decay)")
     p.add_argument("--recipe", default="default", choices=sorted(RECIPES))
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="more config overrides (repeatable)")

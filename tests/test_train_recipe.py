@@ -267,3 +267,48 @@ def test_cnn_memory_mode_of_a_run(tmp_path, train, mode):
     assert stacks and all(m.memory == mode for m in stacks)
     with pytest.raises(ConfigError, match="cnn_memory"):
         standin_config(cnn_memory="none")
+
+
+def _record_lrs(trainer) -> list[float]:
+    """The learning rate of every optimizer step the trainer takes from now on."""
+    seen: list[float] = []
+    step = trainer.optimizer.step
+
+    def recording_step(*args, **kwargs):
+        seen.append(trainer.optimizer.param_groups[0]["lr"])
+        return step(*args, **kwargs)
+
+    trainer.optimizer.step = recording_step
+    return seen
+
+
+def test_lr_decay_falls_linearly_to_zero_over_the_last_fraction(tmp_path):
+    cfg = standin_config(steps=10, lr_decay=0.4)
+    trainer = make_trainer(tmp_path / "a", cfg)
+    seen = _record_lrs(trainer)
+    trainer.fit()
+    # constant for steps 0..5, then (10 - s) / 4 of train.lr: 1, 0.75, 0.5, 0.25
+    assert seen == pytest.approx([1e-2] * 7 + [0.75e-2, 0.5e-2, 0.25e-2])
+    # a resumed run to 16 steps: the schedule follows the new length (from step 10 the factor
+    # is min(1, (16 - s) / 6.4) = 1 until s = 9.6), and no note says that train.lr changed
+    resumed = make_trainer(tmp_path / "a", resume=True, steps=16)
+    seen = _record_lrs(resumed)
+    resumed.fit()
+    assert seen == pytest.approx([1e-2 * min(1.0, (16 - s) / 6.4) for s in range(10, 16)])
+    notes = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert not [n for n in notes if n.get("kind") == "note" and "train.lr" in str(n)]
+    with pytest.raises(ConfigError, match="lr_decay=1.5 must be in"):
+        standin_config(lr_decay=1.5)
+
+
+def test_lr_decay_with_a_time_budget_follows_the_clock():
+    from lpwm.train.recipe import lr_factor
+
+    tc = standin_config(steps=1000, lr_decay=0.5, max_minutes=10).train
+    assert lr_factor(tc, 0, 0.0) == 1.0
+    assert lr_factor(tc, 10, 300.0) == 1.0  # half the time: the decay starts
+    assert lr_factor(tc, 20, 450.0) == pytest.approx(0.5)  # the clock is further than the steps
+    assert lr_factor(tc, 900, 60.0) == pytest.approx(0.2)  # the steps are further than the clock
+    assert lr_factor(tc, 20, 700.0) == 0.0
+    tc.lr_decay = 0.0
+    assert lr_factor(tc, 999, 599.0) == 1.0

@@ -297,6 +297,11 @@ class TrainConfig:
     # memory, one more CNN forward); "auto" = keep in fast mode, lean otherwise
     cnn_memory: str = "auto"
     max_minutes: float = 0.0  # 0 = no time limit
+    # the last fraction of the run over which the learning rate falls linearly from train.lr
+    # to 0 (lpwm.train.recipe.lr_factor); the run ends at train.steps or, when it is set, after
+    # train.max_minutes of this `fit`, whichever comes first. 0 = a constant learning rate (the
+    # reference)
+    lr_decay: float = 0.0
     # initial weights (fine-tuning): a run folder, a checkpoint folder or a .safetensors file of
     # this model's state dict; "" = random initialisation. Not used when a run is resumed.
     init_from: str = ""
@@ -324,6 +329,9 @@ class TrainConfig:
                 raise ConfigError(f"{prefix}.{name} must be >= 0")
         if self.lr <= 0:
             raise ConfigError(f"{prefix}.lr must be > 0")
+        if not 0.0 <= self.lr_decay <= 1.0:
+            raise ConfigError(f"{prefix}.lr_decay={self.lr_decay} must be in [0, 1] (a fraction "
+                              "of the run)")
         _choice(self, prefix, "cnn_memory", ["auto", "lean", "keep", "recompute"])
 
 

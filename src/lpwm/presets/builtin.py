@@ -23,7 +23,8 @@ def _tiny() -> LpwmConfig:
     shallow glimpse and background decoders (one upsampling level each, 16-d background
     latent), D = 64, T = 4 (clips of 5 frames), a residual dynamics prior; trained with a
     static stage of 350 steps (during which the dynamics learns on detached particles), a
-    transparency warm-up of 100 and PyTorch's default initialisation. Pair it with
+    transparency warm-up of 100, PyTorch's default initialisation and a learning rate that
+    falls to 0 over the last fifth of the run (steps or train.max_minutes). Pair it with
     `lpwm data make sprites --size 32` or any other 32x32 data."""
     p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=8, anchor_s=0.25,
                        feat_dim=4, bg_feat_dim=16, obj_res_from_fc=8, obj_base_ch=16,
@@ -37,7 +38,7 @@ def _tiny() -> LpwmConfig:
                       data=DataConfig(batch_size=8),
                       train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200,
                                         static_steps=350, static_dynamics=True,
-                                        transparency_warmup=100))
+                                        transparency_warmup=100, lr_decay=0.2))
 
 
 def _tiny_v1() -> LpwmConfig:

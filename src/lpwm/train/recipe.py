@@ -1,7 +1,8 @@
 """The training recipe's per-run and per-step choices, apart from the training loop
 (`lpwm.train.trainer`): the precision of the loss (`train.bf16`, `train.fast`), what the
 particle CNNs keep for backward (`train.cnn_memory`), the loss config of each step (the static
-stage, `train.static_dynamics`, the context KL warm-up) and the transparency head that
+stage, `train.static_dynamics`, the context KL warm-up), the learning rate of each step
+(`train.lr_decay`) and the transparency head that
 `train.transparency_warmup` holds back (docs/training.md).
 """
 from __future__ import annotations
@@ -68,3 +69,16 @@ def loss_config_at(cfg: LpwmConfig, step: int) -> LossConfig:
         stage = math.floor(10 * step / warm) / 10
         loss = replace(loss, ctx_kl_scale=loss.ctx_kl_scale * stage)
     return loss
+
+
+def lr_factor(tc: TrainConfig, step: int, elapsed_s: float) -> float:
+    """The multiplier of `train.lr` at optimizer step `step` (0-based) after `elapsed_s` seconds
+    of training: 1, then over the last `train.lr_decay` of the run a linear fall to 0 at its
+    end (a "warmup-stable-decay" schedule without warm-up). The run's progress is step /
+    train.steps, or elapsed / train.max_minutes when that is further (a time budget)."""
+    if tc.lr_decay <= 0:
+        return 1.0
+    progress = step / tc.steps
+    if tc.max_minutes > 0:
+        progress = max(progress, elapsed_s / (60.0 * tc.max_minutes))
+    return min(1.0, max(0.0, (1.0 - progress) / tc.lr_decay))

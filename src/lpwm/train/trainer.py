@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -56,6 +56,7 @@ from lpwm.train.monitor import HealthWatch, RunMonitor, image_grid
 from lpwm.train.recipe import (
     cnn_memory_mode,
     loss_config_at,
+    lr_factor,
     transparency_head,
     uses_bf16,
 )
@@ -373,7 +374,8 @@ class Trainer:
         names = {"lr": "train.lr", "betas": "train.adam_betas", "eps": "train.adam_eps",
                  "weight_decay": "train.weight_decay"}
         for key, value in wanted.items():
-            saved = {tuple(g[key]) if key == "betas" else g[key] for g in self.optimizer.param_groups}
+            saved = {tuple(g[key]) if key == "betas" else g.get("base_lr", g[key]) if key == "lr"
+                     else g[key] for g in self.optimizer.param_groups}
             if saved != {value}:
                 was = ", ".join(str(list(v) if key == "betas" else v) for v in sorted(saved))
                 notes.append(f"{names[key]} is now {list(value) if key == 'betas' else value} "
@@ -431,6 +433,7 @@ class Trainer:
         tc = self.cfg.train
         t_start = time.monotonic()
         self._t_log, self._step_log = t_start, self.step
+        self._fit_elapsed = 0.0  # seconds of this fit, as agreed at the last sync step
         self.monitor.time_limit(t_start, 60.0 * tc.max_minutes)
         reason = "done"
         if self._lock is not None and not self._lock.held:
@@ -453,7 +456,7 @@ class Trainer:
                 stop = self._local_stop(t_start)
                 # One process may stop on its own; several agree at the next sync step.
                 if log_now or eval_now or ckpt_now or (stop and not self.info.distributed):
-                    stop = self._check_health(stop)
+                    stop = self._check_health(stop, time.monotonic() - t_start)
                     if log_now or stop:
                         self._log()
                     val = self._evaluate() if eval_now else None
@@ -504,9 +507,18 @@ class Trainer:
         if self.step < self.cfg.train.transparency_warmup:
             for p in self._held_back:  # Adam skips parameters without a gradient
                 p.grad = None
+        self._set_lr()
         self.optimizer.step()
         mean = losses[0] if accum == 1 else torch.stack(losses).mean()
         return mean, {k: v / accum for k, v in logs_sum.items()}
+
+    def _set_lr(self) -> None:
+        """This step's learning rate (`train.lr_decay`); each group keeps `train.lr` as
+        "base_lr", which a resumed run compares with its config."""
+        tc = self.cfg.train
+        lr = tc.lr * lr_factor(tc, self.step, self._fit_elapsed)
+        for group in self.optimizer.param_groups:
+            group["lr"], group["base_lr"] = lr, tc.lr
 
     def _loss_cfg_at(self, step: int) -> LossConfig:
         """The loss config of optimizer step `step` (`lpwm.train.recipe.loss_config_at`)."""
@@ -538,16 +550,22 @@ class Trainer:
         limit = self.cfg.train.max_minutes
         return 1 if limit > 0 and time.monotonic() - t_start > 60.0 * limit else 0
 
-    def _check_health(self, stop: int) -> int:
+    def _check_health(self, stop: int, elapsed_s: Optional[float] = None) -> int:
         """The one device read of a sync step: first non-finite step and stop request, agreed
-        by all processes. Raises NonFiniteLossError; returns the agreed stop code."""
+        by all processes, and the fit's elapsed time (the slowest process's: every process
+        then computes the same learning rate, `lpwm.train.recipe.lr_factor`). Raises
+        NonFiniteLossError; returns the agreed stop code."""
         steps = torch.tensor([s for s, _ in self._unchecked], device=self.device)
         finite = torch.isfinite(torch.stack([loss for _, loss in self._unchecked]))
         first_bad = torch.where(finite, _NO_STEP, steps).min().clamp(max=self._bad_local)
-        flags = torch.stack([-first_bad, torch.tensor(stop, device=self.device)])
-        bad_neg, stop = dist_utils.all_reduce_max(flags).tolist()
+        ms = int(1000 * elapsed_s) if elapsed_s is not None else 0
+        flags = torch.stack([-first_bad, torch.tensor(stop, device=self.device),
+                             torch.tensor(ms, device=self.device)])
+        bad_neg, stop, ms = dist_utils.all_reduce_max(flags).tolist()
         if -bad_neg < _NO_STEP:
             self._fail(-bad_neg)
+        if elapsed_s is not None:
+            self._fit_elapsed = ms / 1000.0
         self._unchecked, self._recent_logs = [], {}
         return int(stop)
 
