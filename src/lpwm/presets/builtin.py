@@ -19,14 +19,14 @@ from lpwm.config import (
 
 def _tiny() -> LpwmConfig:
     """Trains on a 2-core CPU in minutes (docs/training.md, "The default recipe"): 32x32 frames,
-    M = 64 proposals (4x4 patches) of which the L = 8 most certain are rendered, 8-px glimpses,
+    M = 64 proposals (4x4 patches) of which the L = 12 most certain are rendered, 8-px glimpses,
     shallow glimpse and background decoders (one upsampling level each, 16-d background
     latent), D = 64, T = 4 (clips of 5 frames), a residual dynamics prior; trained with a
     static stage of 350 steps (during which the dynamics learns on detached particles), a
     transparency warm-up of 100, PyTorch's default initialisation and a learning rate that
     falls to 0 over the last fifth of the run (steps or train.max_minutes). Pair it with
     `lpwm data make sprites --size 32` or any other 32x32 data."""
-    p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=8, anchor_s=0.25,
+    p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=12, anchor_s=0.25,
                        feat_dim=4, bg_feat_dim=16, obj_res_from_fc=8, obj_base_ch=16,
                        obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16, bg_res_from_fc=16,
                        mlp_hidden_dim=128, obj_ch_mult=(1, 2), obj_ch_mult_prior=(1,),
