@@ -44,14 +44,7 @@ from lpwm.config import ConfigError, LossConfig, LpwmConfig
 from lpwm.particles.spatial import set_cnn_memory
 from lpwm.perf import retain_freed_memory
 from lpwm.train import distributed as dist_utils
-from lpwm.train.checkpoint import (
-    CheckpointError,
-    CheckpointManager,
-    capture_rng,
-    load_weights,
-    restore_rng,
-    resume_fields,
-)
+from lpwm.train.checkpoint import CheckpointManager, capture_rng, restore_rng
 from lpwm.train.monitor import HealthWatch, RunMonitor, image_grid
 from lpwm.train.recipe import (
     cnn_memory_mode,
@@ -60,15 +53,12 @@ from lpwm.train.recipe import (
     transparency_head,
     uses_bf16,
 )
+from lpwm.train.resume import WeightGuard, init_weights, load_last
 from lpwm.train.rundir import RunDirError, check_run_dir, write_run_dir
 from lpwm.train.stream import BatchStream
 
 _STOP_REASONS = {1: "time limit (train.max_minutes)", 2: "SIGTERM"}
 _NO_STEP = 2 ** 62
-# A checkpoint is "good" when its weights are finite and neither their RMS nor their largest
-# magnitude grew by more than these factors since the previous good checkpoint (or the start).
-_GOOD_RMS_GROWTH = 10.0
-_GOOD_MAX_GROWTH = 100.0
 
 
 class NonFiniteLossError(RuntimeError):
@@ -189,7 +179,7 @@ class Trainer:
             raise TypeError(f"{type(self.model).__name__} has no compute_loss(batch, loss_cfg, "
                             "warmup) method")
         if tc.init_from and not resume:
-            self._init_weights(tc.init_from, notes)
+            init_weights(self.model, tc.init_from, notes)
         self._held_back = transparency_head(self.model) if tc.transparency_warmup > 0 else []
         self.optimizer = torch.optim.Adam(
             [p for p in self.model.parameters() if p.requires_grad], lr=tc.lr,
@@ -212,10 +202,15 @@ class Trainer:
 
         self.step = 0
         self._elapsed_before = 0.0
-        self._weights_ref = None
-        rng = self._load_last(notes) if resume else None  # before DDP copies the weights
-        if self._weights_ref is None:
-            self._weights_ref = self._weights_health()
+        rng, weights_ref = None, None
+        if resume:  # before DDP copies the weights
+            got = load_last(self.ckpts, self.model, self.optimizer, self.stream, self.cfg,
+                            self.info, notes)
+            self.step, self._elapsed_before, weights_ref, rng = (got.step, got.elapsed_s,
+                                                                 got.weights_ref, got.rng)
+            if got.reseed is not None:
+                _seed_all(got.reseed)
+        self._guard = WeightGuard(self.model, weights_ref)
         # On the CPU the loss is checked before each backward pass (a non-finite loss can crash
         # it); reading a CPU scalar costs nothing, whereas on a GPU it would stall every step.
         self._check_each_step = self.device.type == "cpu"
@@ -307,106 +302,6 @@ class Trainer:
                              f"images, the model expects {p.n_views} of {p.image_size}x"
                              f"{p.image_size}: set model.particles.image_size / n_views (or "
                              "choose a preset made for this data)")
-
-    def _init_weights(self, source: str, notes: list[str]) -> None:
-        """Start from the weights in `source` (train.init_from); every key and shape must match."""
-        state = load_weights(source)
-        own = self.model.state_dict()
-        missing = sorted(set(own) - set(state))
-        unexpected = sorted(set(state) - set(own))
-        wrong = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
-        if missing or unexpected or wrong:
-            def few(keys):
-                return ", ".join(keys[:5]) + (f" (+{len(keys) - 5} more)" if len(keys) > 5 else "")
-            parts = [f"{len(missing)} missing: {few(missing)}" if missing else "",
-                     f"{len(unexpected)} unexpected: {few(unexpected)}" if unexpected else "",
-                     f"{len(wrong)} of another shape: {few(wrong)}" if wrong else ""]
-            raise CheckpointError(f"train.init_from={source}: the weights do not fit the model "
-                                  f"built from this config ({'; '.join(p for p in parts if p)})")
-        self.model.load_state_dict(state)
-        notes.append(f"initial weights from {source}")
-
-    def _load_last(self, notes: list[str]) -> dict | None:
-        """Load weights, optimizer, step and data position; return this process's RNG state."""
-        ckpt = self.ckpts.load("last", map_location="cpu")
-        try:
-            self.model.load_state_dict(ckpt.model_state)
-        except RuntimeError as e:
-            raise CheckpointError(f"{ckpt.path} does not fit the model built from the run's "
-                                  f"config: {e}") from e
-        data, saved_world, rngs, self._elapsed_before = resume_fields(ckpt)
-        if ckpt.optim_state is not None:
-            try:
-                self.optimizer.load_state_dict(ckpt.optim_state)
-            except (ValueError, KeyError, TypeError, RuntimeError) as e:
-                raise CheckpointError(f"{ckpt.path}: the optimizer state does not fit the "
-                                      f"model built from the run's config ({e})") from None
-            self._apply_hyperparameters(notes)
-        self.step = ckpt.step
-        health = ckpt.meta.get("health")
-        if isinstance(health, dict) and isinstance(health.get("ref"), dict):
-            self._weights_ref = {k: float(v) for k, v in health["ref"].items()
-                                if isinstance(v, (int, float))} or None
-        data = dict(data)
-        notes.append(f"resumed from {ckpt.path.name} (step {ckpt.step})")
-        if self.ckpts.rebuilt:
-            notes.append(f"{self.ckpts.index_path} was missing; rebuilt from the checkpoint "
-                         "folders")
-        if saved_world == self.info.world_size and len(rngs) == saved_world:
-            self.stream.load_state_dict(data)
-            return rngs[self.info.rank]
-        # Another number of processes: the shards differ, so only an approximate continuation.
-        per_rank = data["index"] * saved_world // self.info.world_size
-        data["index"] = per_rank - per_rank % self.cfg.data.batch_size
-        self.stream.load_state_dict(data)
-        notes.append(f"the checkpoint was written by {saved_world} process(es), this run has "
-                     f"{self.info.world_size}: data order and noise continue approximately, "
-                     "not exactly")
-        _seed_all(self.cfg.train.seed + 1 + self.info.rank + 7919 * ckpt.step)
-        return None
-
-    def _apply_hyperparameters(self, notes: list[str]) -> None:
-        """Make the loaded optimizer use the config's Adam settings (the config, not the saved
-        state, is what the run folder records), noting each that the checkpoint had otherwise."""
-        tc = self.cfg.train
-        wanted = {"lr": tc.lr, "betas": tuple(tc.adam_betas), "eps": tc.adam_eps,
-                  "weight_decay": tc.weight_decay}
-        names = {"lr": "train.lr", "betas": "train.adam_betas", "eps": "train.adam_eps",
-                 "weight_decay": "train.weight_decay"}
-        for key, value in wanted.items():
-            saved = {tuple(g[key]) if key == "betas" else g.get("base_lr", g[key]) if key == "lr"
-                     else g[key] for g in self.optimizer.param_groups}
-            if saved != {value}:
-                was = ", ".join(str(list(v) if key == "betas" else v) for v in sorted(saved))
-                notes.append(f"{names[key]} is now {list(value) if key == 'betas' else value} "
-                             f"(the checkpoint's optimizer had {was})")
-            for group in self.optimizer.param_groups:
-                group[key] = value
-
-    def _weights_health(self) -> dict[str, float]:
-        """{"rms", "max_abs", "finite"} of the trainable parameters (one device read)."""
-        params = [p.detach() for p in self.model.parameters() if p.requires_grad]
-        if not params:
-            return {"rms": 0.0, "max_abs": 0.0, "finite": 1.0}
-        with torch.no_grad():
-            sq = torch.stack([p.float().pow(2).sum() for p in params]).sum()
-            mx = torch.stack([p.float().abs().max() for p in params]).max()
-            n = sum(p.numel() for p in params)
-            sq, mx = torch.stack([sq, mx]).tolist()
-        finite = math.isfinite(sq) and math.isfinite(mx)
-        return {"rms": math.sqrt(sq / max(n, 1)) if finite else float("inf"),
-                "max_abs": mx if finite else float("inf"), "finite": float(finite)}
-
-    def _judge_checkpoint(self) -> tuple[bool, dict[str, Any]]:
-        """Whether the weights about to be saved are good (finite, no sudden growth; see
-        _GOOD_RMS_GROWTH), and the health record stored with the checkpoint."""
-        now, ref = self._weights_health(), self._weights_ref or {}
-        good = bool(now["finite"]) and (
-            now["rms"] <= _GOOD_RMS_GROWTH * max(ref.get("rms", 0.0), 1e-3)
-            and now["max_abs"] <= _GOOD_MAX_GROWTH * max(ref.get("max_abs", 0.0), 1.0))
-        if good:
-            self._weights_ref = now
-        return good, {"good": good, "weights": now, "ref": dict(self._weights_ref or {})}
 
     def _stop_before_backward(self, loss: torch.Tensor, logs: dict[str, Any]) -> None:
         """Called with a micro-batch's loss before its backward pass (CPU): all processes agree
@@ -664,7 +559,7 @@ class Trainer:
         rngs = dist_utils.all_gather_objects(capture_rng(self.device))
         if not self.info.is_main:
             return
-        good, health = self._judge_checkpoint()
+        good, health = self._guard.judge()
         meta = {"config": self.cfg.to_dict(), "rng": rngs, "data": self.stream.state_dict(),
                 "world_size": self.info.world_size, "elapsed_s": self._elapsed_before + elapsed,
                 "torch": torch.__version__, "health": health}
