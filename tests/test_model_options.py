@@ -111,6 +111,39 @@ def test_mlp_projection_keeps_the_mlps():
         assert key in sd
 
 
+def test_background_map_latent_is_a_coarse_spatial_map_whatever_the_projection():
+    # bg_ch_mult (1, 1, 2) on 32x32: the background encoder's map is 8x8; 3 channels per cell
+    m = _model(bg_latent="map", bg_feat_dim=192, bg_res_from_fc=8)
+    bg, dec = m.encoder.bg_encoder, m.decoder.bg_dec.latent_to_feat_map
+    assert bg.to_mu is None and bg.to_latent.weight.shape == (3, 8, 1, 1)
+    assert dec.from_latent_lin is None and dec.channels == 3
+    # the glimpse latents keep the MLPs of latent_projection="mlp"
+    assert m.encoder.particle_features_enc.to_latent is None
+    z = torch.randn(2, 192)
+    assert torch.equal(dec(z), z.reshape(2, 3, 8, 8))  # cell (i, j) of channel c: z[c*64 + 8i + j]
+    img = m.decoder.bg_dec(z)
+    assert img.shape == (2, 3, 32, 32)
+    # a change of one cell's latent changes the background near that cell more than far away
+    z2 = z.clone()
+    z2[:, 0] += 5.0  # channel 0, cell (0, 0): the top-left 4x4 pixels
+    diff = (m.decoder.bg_dec(z2) - img).abs().mean((0, 1))
+    assert diff[:8, :8].mean() > 2 * diff[16:, 16:].mean()  # (GroupNorm spreads a little)
+    x = _frames()
+    enc = m.encode(x, deterministic=True)
+    assert enc.state.bg.shape[-1] == 192
+
+
+@pytest.mark.parametrize("fields, needs", [({"bg_feat_dim": 100, "bg_res_from_fc": 8}, "multiple of 64"),
+                                           ({"bg_feat_dim": 192, "bg_res_from_fc": 4}, "equal to")])
+def test_background_map_latent_refuses_sizes_that_do_not_fill_the_map(fields, needs):
+    from lpwm.config import ConfigError
+
+    cfg = dataclasses.replace(P, bg_latent="map", **fields)
+    with pytest.raises(ConfigError, match=needs) as e:
+        cfg.validate("model.particles")
+    assert "model.particles.bg_latent='map'" in str(e.value)
+
+
 def test_image_context_token_falls_back_to_an_mlp():
     att = _model(mlp_hidden_dim=40).encoder.particle_inter_enc  # 40 is not a multiple of 8x8
     assert att.to_latent is None and att.to_latent_lin[0].weight.shape == (40, 8 * 64)

@@ -74,6 +74,12 @@ class ParticleConfig:
     # feature map's cells, else the MLP. (The image-context token of the particle attention
     # always follows the reference's rule.)
     latent_projection: str = "mlp"
+    # the background latent: "vector" (the reference: projected through `latent_projection`'s
+    # rule) or "map" (a lpwm option): a coarse spatial map, bg_feat_dim = c * r * r for the
+    # background encoder's output side r (image_size / 2^(len(bg_ch_mult) - 1)) and
+    # bg_res_from_fc = r, met by a 1x1 conv and a reshape, so that a textured background is
+    # decoded from local latents instead of one global vector
+    bg_latent: str = "vector"
     scale_std: float = 0.3
     offset_std: float = 0.2
     obj_on_alpha: float = 0.01
@@ -106,6 +112,7 @@ class ParticleConfig:
         _choice(self, prefix, "pad_mode", ["zeros", "replicate", "reflect", "circular"])
         _choice(self, prefix, "transparency_param", ["reference", "paper"])
         _choice(self, prefix, "latent_projection", ["mlp", "reference"])
+        _choice(self, prefix, "bg_latent", ["vector", "map"])
         _choice(self, prefix, "init", ["reference", "torch"])
         if self.num_res_blocks < 1:
             raise ConfigError(f"{prefix}.num_res_blocks={self.num_res_blocks} must be >= 1")
@@ -113,15 +120,26 @@ class ParticleConfig:
                         f"the glimpse side (anchor_s * image_size = {self.glimpse_size} px)")
         _decoder_levels(prefix, "bg", self.bg_res_from_fc, self.image_size,
                         f"image_size={self.image_size}")
+        if self.bg_latent == "map":
+            side = self.image_size // 2 ** (len(self.bg_ch_mult) - 1)
+            if self.bg_res_from_fc != side or self.bg_feat_dim % (side * side):
+                raise ConfigError(
+                    f"{prefix}.bg_latent='map' needs {prefix}.bg_res_from_fc equal to the background "
+                    f"encoder's output side image_size / 2^(len(bg_ch_mult) - 1) = {side} and "
+                    f"{prefix}.bg_feat_dim a multiple of {side * side} (channels per cell); got "
+                    f"bg_res_from_fc={self.bg_res_from_fc}, bg_feat_dim={self.bg_feat_dim}")
 
     def cnn_blocks(self) -> dict:
         """Keyword arguments of `lpwm.nn.cnn.CNNEncoder` / `CNNDecoder` for the block options."""
         return dict(num_res_blocks=self.num_res_blocks, residual=self.use_resblock,
                     mid_blocks=self.cnn_mid_blocks)
 
-    def map_projection(self, latent_dim: int, cells: int) -> bool:
+    def map_projection(self, latent_dim: int, cells: int, background: bool = False) -> bool:
         """Whether a glimpse/background latent of size latent_dim meets a feature map of `cells`
-        cells through a 1x1 conv or a reshape (True) instead of the MLP (`latent_projection`)."""
+        cells through a 1x1 conv or a reshape (True) instead of the MLP (`latent_projection`,
+        and `bg_latent` for the background's)."""
+        if background and self.bg_latent == "map":
+            return True
         return self.latent_projection == "reference" and latent_dim % cells == 0
 
     @property

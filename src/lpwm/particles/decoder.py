@@ -37,10 +37,10 @@ class _LatentToMap(nn.Module):
     (hidden `mlp_hidden_dim`), gives `ch` channels. `channels` is the c the CNN receives.
     """
 
-    def __init__(self, cfg: ParticleConfig, d_in: int, ch: int, res: int):
+    def __init__(self, cfg: ParticleConfig, d_in: int, ch: int, res: int, background: bool = False):
         super().__init__()
         self.res = res
-        if cfg.map_projection(d_in, res * res):
+        if cfg.map_projection(d_in, res * res, background):
             self.channels = d_in // (res * res)
             self.from_latent_lin = None
         else:
@@ -83,7 +83,8 @@ class BackgroundDecoder(nn.Module):
         n_up = int(math.log2(cfg.image_size) - math.log2(r))
         if 2 ** n_up * r != cfg.image_size:
             raise ValueError(f"image_size {cfg.image_size} must be bg_res_from_fc={r} times a power of 2")
-        self.latent_to_feat_map = _LatentToMap(cfg, cfg.bg_feat_dim, cfg.bg_final_cnn_ch, r)
+        self.latent_to_feat_map = _LatentToMap(cfg, cfg.bg_feat_dim, cfg.bg_final_cnn_ch, r,
+                                               background=True)
         self.cnn = CNNDecoder(self.latent_to_feat_map.channels, cfg.bg_base_ch,
                               cfg.bg_ch_mult[:n_up + 1], out_ch=cfg.channels, pad_mode="replicate",
                               **cfg.cnn_blocks())

@@ -42,7 +42,7 @@ def _glimpse_cnn(cfg: ParticleConfig) -> tuple[CNNEncoder, int]:
 
 
 def build_map_to_latent(owner: nn.Module, cfg: ParticleConfig, channels: int, cells: int,
-                        latent_dim: int) -> None:
+                        latent_dim: int, background: bool = False) -> None:
     """Give `owner` the projection of a CNN feature map [N, C, h, w] to a latent [N, d]
     (docs/reference.md §2.1; the reference's names, so that weights load by name).
 
@@ -50,7 +50,7 @@ def build_map_to_latent(owner: nn.Module, cfg: ParticleConfig, channels: int, ce
     `owner.to_latent` to d/(h*w) channels, flattened channel-major. Otherwise `owner.to_mu`, a
     two-layer GELU MLP (hidden `mlp_hidden_dim`) on the flattened map.
     """
-    if cfg.map_projection(latent_dim, cells):
+    if cfg.map_projection(latent_dim, cells, background):
         owner.to_latent = nn.Conv2d(channels, latent_dim // cells, 1)
         owner.to_mu = None
     else:
@@ -164,7 +164,8 @@ class BackgroundEncoder(nn.Module):
         self.bg_cnn_enc = CNNEncoder(cfg.channels, cfg.bg_base_ch, cfg.bg_ch_mult,
                                      cfg.bg_final_cnn_ch, pad_mode=cfg.pad_mode, **cfg.cnn_blocks())
         cells = _cnn_out_side(cfg.image_size, cfg.bg_ch_mult) ** 2
-        build_map_to_latent(self, cfg, cfg.bg_final_cnn_ch, cells, cfg.bg_feat_dim)
+        build_map_to_latent(self, cfg, cfg.bg_final_cnn_ch, cells, cfg.bg_feat_dim,
+                            background=True)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         return map_to_latent(self, run_cnn(self.bg_cnn_enc, x * mask)).float()

@@ -19,18 +19,19 @@ from lpwm.config import (
 
 def _tiny() -> LpwmConfig:
     """Trains on a 2-core CPU in minutes (docs/training.md, "The default recipe"): 32x32 frames,
-    M = 64 proposals (4x4 patches) of which the L = 12 most certain are rendered, 8-px glimpses,
-    shallow glimpse and background decoders (one upsampling level each, 16-d background
-    latent), D = 64, T = 4 (clips of 5 frames), a residual dynamics prior; trained with a
-    static stage of 350 steps (during which the dynamics learns on detached particles), a
+    M = 64 proposals (4x4 patches) of which the L = 12 most certain are rendered, 8-px glimpses
+    decoded from 8x8, a background latent that is a coarse 8x8 map of 3 channels (each cell
+    4x4 px; `bg_latent="map"`) decoded with two upsampling levels, D = 64, T = 4 (clips of 5
+    frames), a residual dynamics prior; trained with a static stage of 350 steps (during which
+    the dynamics learns on detached particles), a
     transparency warm-up of 100, PyTorch's default initialisation and a learning rate that
     falls to 0 over the last fifth of the run (steps or train.max_minutes). Pair it with
     `lpwm data make sprites --size 32` or any other 32x32 data."""
     p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=12, anchor_s=0.25,
-                       feat_dim=4, bg_feat_dim=16, obj_res_from_fc=8, obj_base_ch=16,
-                       obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16, bg_res_from_fc=16,
-                       mlp_hidden_dim=128, obj_ch_mult=(1, 2), obj_ch_mult_prior=(1,),
-                       bg_ch_mult=(1, 2), init="torch")
+                       feat_dim=4, bg_latent="map", bg_feat_dim=192, obj_res_from_fc=8,
+                       obj_base_ch=16, obj_final_cnn_ch=16, bg_base_ch=16, bg_final_cnn_ch=16,
+                       bg_res_from_fc=8, mlp_hidden_dim=128, obj_ch_mult=(1, 2),
+                       obj_ch_mult_prior=(1,), bg_ch_mult=(1, 2, 2), init="torch")
     w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2,
                     prior_residual=True)
     return LpwmConfig(model=ModelConfig(particles=p, world=w),
@@ -95,7 +96,10 @@ def _small() -> LpwmConfig:
     from 16x16 with two upsampling levels, D = 128: a laptop-CPU hour or a GPU."""
     cfg = _small_sizes(_tiny())
     p = cfg.model.particles
-    p.obj_ch_mult_prior, p.bg_ch_mult = (1, 2), (1, 2, 2)
+    p.obj_ch_mult_prior = (1, 2)
+    # the background of the recipe before the map latent (not yet measured at 64x64): a 16-d
+    # vector decoded from 16x16 with two upsampling levels
+    p.bg_latent, p.bg_feat_dim, p.bg_res_from_fc, p.bg_ch_mult = "vector", 16, 16, (1, 2, 2)
     cfg.train.lr = 5e-4
     return cfg
 
