@@ -144,6 +144,18 @@ def test_background_map_latent_refuses_sizes_that_do_not_fill_the_map(fields, ne
     assert "model.particles.bg_latent='map'" in str(e.value)
 
 
+@pytest.mark.parametrize("image_size, bg_ch_mult, obj_ch_mult", [(32, (1, 1, 2), (1, 2)),
+                                                                   (64, (1, 2, 2, 2), (1, 2, 2))])
+def test_map_side_properties_are_the_cnns_output_sides(image_size, bg_ch_mult, obj_ch_mult):
+    cfg = dataclasses.replace(P, image_size=image_size, bg_ch_mult=bg_ch_mult,
+                              obj_ch_mult=obj_ch_mult, obj_ch_mult_prior=obj_ch_mult)
+    bg = CNNEncoder(3, 8, cfg.bg_ch_mult, 8)(torch.zeros(1, 3, image_size, image_size))
+    s = cfg.glimpse_size
+    glimpse = CNNEncoder(3, 8, cfg.obj_ch_mult, 8)(torch.zeros(1, 3, s, s))
+    assert bg.shape[-2:] == (cfg.bg_map_side, cfg.bg_map_side)
+    assert glimpse.shape[-2:] == (cfg.glimpse_map_side, cfg.glimpse_map_side)
+
+
 def test_image_context_token_falls_back_to_an_mlp():
     att = _model(mlp_hidden_dim=40).encoder.particle_inter_enc  # 40 is not a multiple of 8x8
     assert att.to_latent is None and att.to_latent_lin[0].weight.shape == (40, 8 * 64)

@@ -121,7 +121,7 @@ class ParticleConfig:
         _decoder_levels(prefix, "bg", self.bg_res_from_fc, self.image_size,
                         f"image_size={self.image_size}")
         if self.bg_latent == "map":
-            side = self.image_size // 2 ** (len(self.bg_ch_mult) - 1)
+            side = self.bg_map_side
             if self.bg_res_from_fc != side or self.bg_feat_dim % (side * side):
                 raise ConfigError(
                     f"{prefix}.bg_latent='map' needs {prefix}.bg_res_from_fc equal to the background "
@@ -146,6 +146,18 @@ class ParticleConfig:
     def glimpse_size(self) -> int:
         """S = round(anchor_s * (H - 1)) pixels, as the reference computes it."""
         return int(round(self.anchor_s * (self.image_size - 1)))
+
+    @property
+    def glimpse_map_side(self) -> int:
+        """Side of the glimpse CNN's output map: S / 2^(len(obj_ch_mult) - 1) (each level after
+        the first halves it)."""
+        return self.glimpse_size // 2 ** (len(self.obj_ch_mult) - 1)
+
+    @property
+    def bg_map_side(self) -> int:
+        """Side of the background (and image-context) CNN's output map:
+        image_size / 2^(len(bg_ch_mult) - 1)."""
+        return self.image_size // 2 ** (len(self.bg_ch_mult) - 1)
 
 
 @dataclass

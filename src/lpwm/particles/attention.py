@@ -133,8 +133,7 @@ class ParticleAttentionEncoder(nn.Module):
             torch.randn(1, 1, n_tokens if per_particle_embed else 1, d) * std)
         self.ctx_cnn_enc = CNNEncoder(cfg.channels, cfg.bg_base_ch, cfg.bg_ch_mult,
                                       cfg.bg_final_cnn_ch, pad_mode=cfg.pad_mode, **cfg.cnn_blocks())
-        side = cfg.image_size // 2 ** (len(cfg.bg_ch_mult) - 1)
-        cells = side * side
+        cells = cfg.bg_map_side ** 2
         # the image-context token: a 1x1 conv to D_e/(h*w) channels when D_e is a multiple of the
         # map's cells, else the flattened map through a two-layer MLP (the reference's rule)
         if d % cells == 0:

@@ -30,15 +30,11 @@ from lpwm.particles.spatial import (
 )
 
 
-def _cnn_out_side(side: int, ch_mult: tuple[int, ...]) -> int:
-    return side // 2 ** (len(ch_mult) - 1)
-
-
 def _glimpse_cnn(cfg: ParticleConfig) -> tuple[CNNEncoder, int]:
     """The CNN shared by the attribute and appearance encoders, and its output's cells h*w."""
     cnn = CNNEncoder(cfg.channels, cfg.obj_base_ch, cfg.obj_ch_mult, cfg.obj_final_cnn_ch,
                      pad_mode=cfg.pad_mode, **cfg.cnn_blocks())
-    return cnn, _cnn_out_side(cfg.glimpse_size, cfg.obj_ch_mult) ** 2
+    return cnn, cfg.glimpse_map_side ** 2
 
 
 def build_map_to_latent(owner: nn.Module, cfg: ParticleConfig, channels: int, cells: int,
@@ -163,7 +159,7 @@ class BackgroundEncoder(nn.Module):
         super().__init__()
         self.bg_cnn_enc = CNNEncoder(cfg.channels, cfg.bg_base_ch, cfg.bg_ch_mult,
                                      cfg.bg_final_cnn_ch, pad_mode=cfg.pad_mode, **cfg.cnn_blocks())
-        cells = _cnn_out_side(cfg.image_size, cfg.bg_ch_mult) ** 2
+        cells = cfg.bg_map_side ** 2
         build_map_to_latent(self, cfg, cfg.bg_final_cnn_ch, cells, cfg.bg_feat_dim,
                             background=True)
 

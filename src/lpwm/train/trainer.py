@@ -24,7 +24,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-import random
 import signal
 import threading
 import time
@@ -33,18 +32,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-import numpy as np
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, Dataset
-from torch.utils.data.distributed import DistributedSampler
+from torch.utils.data import Dataset
 
 from lpwm.config import ConfigError, LossConfig, LpwmConfig
 from lpwm.particles.spatial import set_cnn_memory
 from lpwm.perf import retain_freed_memory
 from lpwm.train import distributed as dist_utils
 from lpwm.train.checkpoint import CheckpointManager, capture_rng, restore_rng
+from lpwm.train.evaluation import as_float, seed_all, side_rng, validation_means
 from lpwm.train.monitor import HealthWatch, RunMonitor, image_grid
 from lpwm.train.recipe import (
     cnn_memory_mode,
@@ -110,12 +108,6 @@ class _LossModule(nn.Module):
         return self.model.compute_loss(batch, self.loss_cfg, warmup=warmup)
 
 
-def _seed_all(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2 ** 32)
-    torch.manual_seed(seed)
-
-
 def _make_deterministic() -> None:
     import os
 
@@ -129,10 +121,6 @@ def _build_model(cfg: LpwmConfig) -> nn.Module:
     from lpwm.models import build_model  # the model classes load only when a trainer builds one
 
     return build_model(cfg.model)
-
-
-def _as_float(v: Any) -> float:
-    return float(v.detach().float().item()) if isinstance(v, torch.Tensor) else float(v)
 
 
 class Trainer:
@@ -173,7 +161,7 @@ class Trainer:
         self.ckpts = CheckpointManager(self.run_dir / "checkpoints")
         self.val_batches = val_batches
 
-        _seed_all(tc.seed)  # identical initial weights on every process
+        seed_all(tc.seed)  # identical initial weights on every process
         self.model = (model if model is not None else _build_model(self.cfg)).to(self.device)
         if not callable(getattr(self.model, "compute_loss", None)):
             raise TypeError(f"{type(self.model).__name__} has no compute_loss(batch, loss_cfg, "
@@ -209,7 +197,7 @@ class Trainer:
             self.step, self._elapsed_before, weights_ref, rng = (got.step, got.elapsed_s,
                                                                  got.weights_ref, got.rng)
             if got.reseed is not None:
-                _seed_all(got.reseed)
+                seed_all(got.reseed)
         self._guard = WeightGuard(self.model, weights_ref)
         # On the CPU the loss is checked before each backward pass (a non-finite loss can crash
         # it); reading a CPU scalar costs nothing, whereas on a GPU it would stall every step.
@@ -243,7 +231,7 @@ class Trainer:
         if rng is not None:
             restore_rng(rng, self.device)
         elif not resume:
-            _seed_all(tc.seed + 1 + self.info.rank)  # different noise on every process
+            seed_all(tc.seed + 1 + self.info.rank)  # different noise on every process
 
     @classmethod
     def resume(cls, run_dir: str | Path, steps: int | None = None, data: str | None = None,
@@ -465,10 +453,10 @@ class Trainer:
         return int(stop)
 
     def _fail(self, step: int) -> None:
-        terms = {k: _as_float(v) for k, v in self._recent_logs.get(step, {}).items()}
+        terms = {k: as_float(v) for k, v in self._recent_logs.get(step, {}).items()}
         losses = dict(self._unchecked)
         if step in losses:
-            terms = {"loss": _as_float(losses[step]), **terms}
+            terms = {"loss": as_float(losses[step]), **terms}
         set_aside = ""
         if self.info.is_main:
             index = self.ckpts.index()
@@ -499,7 +487,7 @@ class Trainer:
         dt, steps = max(now - self._t_log, 1e-9), self.step - self._step_log
         per_step = self.cfg.data.batch_size * self.cfg.train.grad_accum * self.info.world_size
         values = {"loss": loss.item() / self.info.world_size}
-        values.update({k: _as_float(v) / n for k, v in self._win_logs.items()})
+        values.update({k: as_float(v) / n for k, v in self._win_logs.items()})
         values.update({"lr": self.optimizer.param_groups[0]["lr"], "epoch": self.stream.epoch,
                        "warmup": self.step <= self.cfg.train.warmup_steps,
                        "steps_per_s": steps / dt, "samples_per_s": steps * per_step / dt})
@@ -515,41 +503,16 @@ class Trainer:
 
     # ------------------------------------------------------------------------------ eval, save
 
-    @contextlib.contextmanager
     def _side_rng(self, seed: int):
-        """Evaluation and sampling draw from their own seeded streams, so that they neither
-        depend on nor disturb the training streams."""
-        state = capture_rng(self.device)
-        was_training = self.model.training
-        try:
-            _seed_all(seed)
-            self.model.eval()
-            with torch.no_grad(), self._autocast():
-                yield
-        finally:
-            self.model.train(was_training)
-            restore_rng(state, self.device)
+        return side_rng(self.model, self.device, seed, self._autocast)
 
     def _evaluate(self) -> dict[str, float] | None:
         """Mean validation loss and logs over up to `val_batches` batches per process."""
-        sampler = DistributedSampler(self.val_data, num_replicas=self.info.world_size,
-                                     rank=self.info.rank, shuffle=False)
-        loader = DataLoader(self.val_data, batch_size=self.cfg.data.batch_size, sampler=sampler,
-                            collate_fn=self.collate_fn, pin_memory=self._cuda)
-        sums: dict[str, Any] = {}
         with self._side_rng(self.cfg.train.seed + 99991 + self.info.rank):
-            for i, batch in enumerate(loader):
-                if i >= self.val_batches:
-                    break
-                loss, logs = self.model.compute_loss(batch.to(self.device, non_blocking=True),
-                                                     self.cfg.loss, warmup=False)
-                for k, v in [("loss", loss.detach().float()), ("batches", 1.0), *logs.items()]:
-                    sums[k] = sums.get(k, 0.0) + v
-        keys = sorted(sums)
-        totals = torch.tensor([_as_float(sums[k]) for k in keys], device=self.device)
-        totals = dict(zip(keys, dist_utils.all_reduce_sum(totals).tolist(), strict=True))
-        count = totals.pop("batches")
-        val = {f"val_{k}": v / count for k, v in totals.items()}
+            val = validation_means(self.model, self.val_data, self.cfg.loss,
+                                   batch_size=self.cfg.data.batch_size, collate_fn=self.collate_fn,
+                                   max_batches=self.val_batches, info=self.info,
+                                   device=self.device, pin_memory=self._cuda)
         self.monitor.record("val", self.step, val)
         self.monitor.scalars(self.step, val, prefix="val")
         self.monitor.say(f"step {self.step}: val loss {val['val_loss']:.5g}")
