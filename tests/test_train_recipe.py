@@ -189,6 +189,40 @@ def test_ctx_kl_scale_weights_only_the_context_kl():
     assert losses[0.25][0] == pytest.approx(losses[0.0][0] + 0.25 * per_unit, rel=1e-5)
 
 
+@pytest.mark.parametrize("transp_grad", [True, False])
+def test_dyn_kl_transp_grad_decides_whether_the_dynamics_kl_pushes_transparency(transp_grad):
+    """loss.dyn_kl_transp_grad: the dynamics KL of position, scale, depth and features is
+    weighted by z_t either way (same loss); only with True does that weight pass a gradient to
+    z_t. With the static KLs and the regulariser off, that weight is the only way from the
+    loss to z_t (the rendering was computed before z_t became a leaf here)."""
+    from dataclasses import replace
+
+    from lpwm.models import build_model
+    from lpwm.objective import elbo
+    from lpwm.presets import get_preset
+
+    cfg = get_preset("tiny")
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    x = torch.rand(2, cfg.model.world.horizon + 1, 3, 32, 32)
+    with torch.no_grad():
+        out = model(x, deterministic=True)
+    z = out.post.z_transp.clone().requires_grad_(True)
+    out.post = replace(out.post, z_transp=z)
+    lcfg = replace(cfg.loss, beta_kl=0.0, beta_obj=0.0, dyn_kl_transp_grad=transp_grad)
+    loss, logs = elbo(out, x, cfg.model.particles, lcfg)
+    reference, _ = elbo(out, x, cfg.model.particles, replace(lcfg, dyn_kl_transp_grad=True))
+    assert float(loss.detach()) == float(reference.detach()) and float(logs["kl_dyn"]) > 0
+    (grad,) = torch.autograd.grad(loss, z, allow_unused=True)
+    if transp_grad:
+        assert grad is not None and grad.abs().sum() > 0
+        # a particle's gradient is beta_dyn times its own dynamics KL (times the loss's scale):
+        # never negative, so gradient descent can only lower z_t for it
+        assert (grad[:, 1:] >= 0).all() and not grad[:, 0].any()
+    else:
+        assert grad is None or not grad.any()
+
+
 class _StandInRecordingAutocast(StandInModel):
     """The stand-in that records, per loss call, whether bf16 autocast was on."""
 

@@ -266,6 +266,11 @@ class LossConfig:
     dyn_detached: bool = False
     # "reference": (sum_m z_t)^2 ; "paper": sum_m z_t^2
     obj_reg: str = "reference"
+    # the dynamics KL of each particle's position, scale, depth and features is weighted by its
+    # transparency z_t. True (the reference): that weight carries a gradient, so a particle can
+    # lower the KL by switching off; False: the weight is a constant (detached), the KL still
+    # pulls the posterior towards the prior but no longer pushes z_t down (not in the reference)
+    dyn_kl_transp_grad: bool = True
     # The correct behaviour (mask padded frames) is on; False reproduces the reference's runs.
     use_done_mask: bool = True
     vgg_weights: str = ""  # local file for the perceptual trunk (recon="vgg")

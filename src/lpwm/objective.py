@@ -154,6 +154,8 @@ def elbo(out, x: torch.Tensor, pcfg: ParticleConfig, cfg: LossConfig, warmup: bo
         if cfg.dyn_detached:
             enc = enc.map(torch.Tensor.detach)
         wt = enc.z_transp[:, sl]
+        if not cfg.dyn_kl_transp_grad:
+            wt = wt.detach()
 
         def dyn_sum(t: torch.Tensor) -> torch.Tensor:  # [B, T', ...] -> scalar / B
             s = per_frame(t)
