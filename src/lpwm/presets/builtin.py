@@ -23,7 +23,8 @@ def _tiny() -> LpwmConfig:
     decoded from 8x8, a background latent that is a coarse 8x8 map of 3 channels (each cell
     4x4 px; `bg_latent="map"`) decoded with two upsampling levels, D = 64, T = 4 (clips of 5
     frames), a residual dynamics prior; trained with a static stage of 350 steps (during which
-    the dynamics learns on detached particles), a
+    the dynamics learns on detached particles), a dynamics KL whose transparency weight passes
+    no gradient (`loss.dyn_kl_transp_grad=False`: particles do not switch off to avoid it), a
     transparency warm-up of 100, PyTorch's default initialisation and a learning rate that
     falls to 0 over the last fifth of the run (steps or train.max_minutes). Pair it with
     `lpwm data make sprites --size 32` or any other 32x32 data."""
@@ -35,7 +36,8 @@ def _tiny() -> LpwmConfig:
     w = WorldConfig(horizon=4, dim=64, ctx_layers=1, ctx_heads=2, dyn_layers=2, dyn_heads=2,
                     prior_residual=True)
     return LpwmConfig(model=ModelConfig(particles=p, world=w),
-                      loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08),
+                      loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08,
+                                      dyn_kl_transp_grad=False),
                       data=DataConfig(batch_size=8),
                       train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200,
                                         static_steps=350, static_dynamics=True,
