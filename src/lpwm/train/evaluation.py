@@ -1,9 +1,9 @@
-"""What the trainer measures and shows between training steps: the validation loss and the
-sample images saved with each checkpoint.
+"""What the trainer measures between training steps: the validation loss (`validation_means`),
+and the seeded side streams (`side_rng`) that it and the trainer's sample images draw from.
 
-Both draw their noise from their own seeded streams (`side_rng`), so an evaluation neither
-depends on nor moves the training's random streams: a run with evaluations every 50 steps
-trains on the same noise as one without them, and an exact resume stays exact.
+Because of those streams an evaluation neither depends on nor moves the training's random
+streams: a run with evaluations every 50 steps trains on the same noise as one without them,
+and an exact resume stays exact.
 """
 from __future__ import annotations
 
