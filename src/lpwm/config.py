@@ -76,8 +76,8 @@ class ParticleConfig:
     latent_projection: str = "mlp"
     # the background latent: "vector" (the reference: projected through `latent_projection`'s
     # rule) or "map" (a lpwm option): a coarse spatial map, bg_feat_dim = c * r * r for the
-    # background encoder's output side r (image_size / 2^(len(bg_ch_mult) - 1)) and
-    # bg_res_from_fc = r, met by a 1x1 conv and a reshape, so that a textured background is
+    # background encoder's output side r (`bg_map_side`) and bg_res_from_fc = r, met by a 1x1
+    # conv and a reshape, so that a textured background is
     # decoded from local latents instead of one global vector
     bg_latent: str = "vector"
     scale_std: float = 0.3
