@@ -2,7 +2,8 @@
 steps, the validation ELBO, `lpwm eval` PSNR / SSIM (cond 2, pred 10) beside copy-last (and
 the first predicted frame's PSNR, and the reconstruction of the predicted frames: the ceiling
 of the prediction), and object discovery (`lpwm.eval.discovery`: the share of objects with an active particle within a
-few pixels, and the IoU of the particles' foreground with the true one).
+few pixels, the share of them that keeps its particle from one frame to the next, and the
+IoU of the particles' foreground with the true one).
 
     .venv/bin/python benchmarks/time_to_quality.py                          # 32x32, 4 worlds
     .venv/bin/python benchmarks/time_to_quality.py --size 64 --minutes 45 --points 5
@@ -146,10 +147,10 @@ def measure(model, data: Path, cfg, eval_episodes: int) -> dict:
     row["rec_psnr"], row["rec_ssim"] = reconstruction_scores(model, data, eval_episodes)
     try:
         d = object_discovery(model, data, split="test", max_episodes=eval_episodes)
-        row.update(found=d.found, fg_iou=d.fg_iou, active=d.active_per_frame,
+        row.update(found=d.found, kept=d.kept, fg_iou=d.fg_iou, active=d.active_per_frame,
                    objects=d.objects_per_frame)
     except (DiscoveryUnavailable, AttributeError):  # a model without particles (DVAE)
-        row.update(found=None, fg_iou=None, active=None, objects=None)
+        row.update(found=None, kept=None, fg_iou=None, active=None, objects=None)
     row["measure_s"] = round(time.monotonic() - t0, 1)
     return row
 
@@ -199,7 +200,7 @@ def _f(v, digits=2, pct=False) -> str:
 
 
 HEADER = ("| world | size | step | train min | CPU min | val ELBO | PSNR (copy) | SSIM (copy) | "
-          "PSNR 1st | rec PSNR / SSIM | found | active / objects | fg IoU | met |")
+          "PSNR 1st | rec PSNR / SSIM | found | kept | active / objects | fg IoU | met |")
 
 
 def met(row: dict) -> bool:
@@ -213,7 +214,8 @@ def format_row(r: dict) -> str:
             f"{r['cpu_min']:.1f} | {r['val_elbo']:.2f} | {_f(r['psnr'])} ({_f(r['copy_psnr'])}) | "
             f"{_f(r['ssim'], 3)} ({_f(r['copy_ssim'], 3)}) | {_f(r.get('psnr_first'))} | "
             f"{_f(r.get('rec_psnr'))} / {_f(r.get('rec_ssim'), 3)} | {_f(r['found'], pct=True)} | "
-            f"{_f(r['active'], 1)} / {_f(r['objects'], 1)} | {_f(r['fg_iou'])} | {'yes' if met(r) else 'no'} |")
+            f"{_f(r.get('kept'), pct=True)} | {_f(r['active'], 1)} / {_f(r['objects'], 1)} | "
+            f"{_f(r['fg_iou'])} | {'yes' if met(r) else 'no'} |")
 
 
 def main(argv=None) -> int:

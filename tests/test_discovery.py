@@ -91,15 +91,22 @@ def test_match_frame_is_one_to_one():
 class _Oracle(torch.nn.Module):
     """A stand-in particle model whose particles are the true sprites (or are off)."""
 
-    def __init__(self, ep, on: bool):
+    def __init__(self, ep, on: bool, relabel: bool = False):
         super().__init__()
-        self.ep, self.on, self.t = ep, on, 0
+        self.ep, self.on, self.t, self.relabel = ep, on, 0, relabel
+
+    def _relabelled(self, v, start):
+        """v [F, N, ...] -> with relabel, frame f's rows rolled by start + f (each object gets
+        another particle index in every frame)."""
+        if not self.relabel:
+            return v
+        return torch.stack([torch.roll(v[f], start + f, 0) for f in range(v.shape[0])])
 
     def encode(self, x, deterministic=True):
         from types import SimpleNamespace
 
         f = x.shape[1]
-        st = torch.from_numpy(self.ep.states[self.t:self.t + f])  # [F, N, 7]
+        st = self._relabelled(torch.from_numpy(self.ep.states[self.t:self.t + f]), self.t)  # [F, N, 7]
         self.t += f
         n = st.shape[1]
         transp = torch.full((1, f, n, 1), 1.0 if self.on else 0.0)
@@ -117,6 +124,7 @@ class _Oracle(torch.nn.Module):
         n = len(self.ep.meta["shapes"])
         masks = torch.zeros(1, f, k, 1, 32, 32)
         masks[0, :, :n, 0] = m * (1.0 if self.on else 0.0)
+        masks[0] = self._relabelled(masks[0], self.t - f)
         return SimpleNamespace(alpha_masks=masks, bg_mask=1 - masks.sum(2).clamp(max=1))
 
 
@@ -130,13 +138,24 @@ def test_object_discovery_counts_true_particles_and_nothing_else(tmp_path):
         assert res.fg_iou == pytest.approx(expect, abs=0.02)
         assert res.frames == 10 and res.objects > 0
         assert res.active_per_frame == pytest.approx(res.objects_per_frame if on else 0.0, abs=0.6)
+    # each sprite keeps its particle from frame to frame: kept is 1
+    res = discovery.object_discovery(_SplitOracle(eps, True), tmp_path / "d", split="test")
+    assert res.kept == 1.0 and 0 < res.kept_pairs < res.matched
+    # the same particles, but another index holds each sprite in every frame: all found, none kept
+    res = discovery.object_discovery(_SplitOracle(eps, True, relabel=True), tmp_path / "d",
+                                     split="test")
+    assert res.found == pytest.approx(1.0, abs=0.02)
+    assert res.kept == 0.0 and res.kept_pairs > 0
+    # nothing found: no pairs, and kept is undefined rather than a made-up number
+    res = discovery.object_discovery(_SplitOracle(eps, False), tmp_path / "d", split="test")
+    assert res.kept_pairs == 0 and res.kept is None
 
 
 class _SplitOracle:
     """Walks the episodes of a split in order, one `_Oracle` each."""
 
-    def __init__(self, eps, on):
-        self.oracles = [_Oracle(ep, on) for ep in eps]
+    def __init__(self, eps, on, relabel=False):
+        self.oracles = [_Oracle(ep, on, relabel) for ep in eps]
         self.i = 0
 
     def _current(self, frames):

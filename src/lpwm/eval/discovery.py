@@ -10,6 +10,11 @@ the posterior means and rendered, and two numbers come out:
   transparency z_t > 0.5 whose alpha mask carries at least one pixel of weight.
 - ``fg_iou``: the IoU, summed over frames, of the particles' foreground (1 - background mask
   > 0.5) with the union of the objects' pixels.
+- ``kept``: of the objects found in two consecutive frames, the share held by the same particle
+  (index) in both. Particles are tied to the proposal patch they come from (paper Sec. 3), so an
+  object that crosses into another patch is often handed to another particle, and the dynamics
+  must then switch one particle off and another on where the object is: a low share means
+  predictions that blur or lose the objects even when every frame's objects are found.
 
     res = object_discovery(model, "data/sprites", split="test")
     res.found, res.fg_iou
@@ -39,6 +44,8 @@ class Discovery:
 
     found: float
     fg_iou: float
+    kept: Optional[float]  # None when no object was found in two consecutive frames
+    kept_pairs: int
     objects: int
     matched: int
     active_per_frame: float
@@ -83,9 +90,10 @@ def ground_truth(episode: Episode, view: int = 0) -> np.ndarray:
 @torch.no_grad()
 def particle_maps(model, frames: torch.Tensor, chunk: int = 16):
     """frames float [T, C, H, W] in [0, 1] -> positions [T, L, 2] (pixels, (y, x)), active
-    bool [T, L], foreground float [T, H, W] (1 - background mask) of the rendered particles."""
+    bool [T, L], foreground float [T, H, W] (1 - background mask) and particle indices int
+    [T, L] (of M) of the rendered particles."""
     h = frames.shape[-1]
-    pos, active, fg = [], [], []
+    pos, active, fg, ids = [], [], [], []
     for i in range(0, frames.shape[0], chunk):
         x = frames[i:i + chunk][None]
         post = model.encode(x, deterministic=True)
@@ -97,17 +105,23 @@ def particle_maps(model, frames: torch.Tensor, chunk: int = 16):
         pos.append((p + 1) * h / 2 - 0.5)
         active.append((t > 0.5) & (mass >= 1.0))
         fg.append(1 - r.bg_mask[0, :, 0])
-    return torch.cat(pos).cpu().numpy(), torch.cat(active).cpu().numpy(), torch.cat(fg).cpu().numpy()
+        ids.append(idx)
+    return tuple(torch.cat(v).cpu().numpy() for v in (pos, active, fg, ids))
+
+
+def match_pairs(objects: np.ndarray, particles: np.ndarray, tol: float) -> list[tuple[int, int]]:
+    """Objects [N, 2] and particles [K, 2] (pixels): the (object row, particle row) pairs of a
+    one-to-one assignment of minimal total distance that lie within `tol` of each other."""
+    if len(objects) == 0 or len(particles) == 0:
+        return []
+    d = np.linalg.norm(objects[:, None] - particles[None], axis=-1)
+    rows, cols = linear_sum_assignment(np.minimum(d, tol * 10))
+    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if d[i, j] <= tol]
 
 
 def match_frame(objects: np.ndarray, particles: np.ndarray, tol: float) -> int:
-    """Objects [N, 2] and particles [K, 2] (pixels): how many objects a one-to-one assignment
-    of minimal total distance places within `tol` of a particle."""
-    if len(objects) == 0 or len(particles) == 0:
-        return 0
-    d = np.linalg.norm(objects[:, None] - particles[None], axis=-1)
-    rows, cols = linear_sum_assignment(np.minimum(d, tol * 10))
-    return int((d[rows, cols] <= tol).sum())
+    """How many objects `match_pairs` places within `tol` of a particle."""
+    return len(match_pairs(objects, particles, tol))
 
 
 def object_discovery(model, data: str | Path, split: str = "test", max_episodes: int = 0,
@@ -127,22 +141,31 @@ def object_discovery(model, data: str | Path, split: str = "test", max_episodes:
     size = int(info["height"])
     tol = float(tol_px) if tol_px is not None else 3.0 * size / 32
     min_px = int(min_pixels) if min_pixels is not None else max(1, round(3 * (size / 32) ** 2))
-    n_obj = n_match = n_frames = 0
+    n_obj = n_match = n_frames = n_pairs = n_kept = 0
     active_total, inter, union = 0, 0.0, 0.0
     for entry in entries:
         ep = load_episode(Path(data) / entry["file"])
         gt = ground_truth(ep)  # [T, N, H, W]
         frames = torch.from_numpy(ep.frames[:, 0]).permute(0, 3, 1, 2).float().div(255).to(device)
-        pos, active, fg = particle_maps(model, frames)
+        pos, active, fg, ids = particle_maps(model, frames)
         yy, xx = np.mgrid[0:size, 0:size]
+        holder_before: dict[int, int] = {}
         for t in range(gt.shape[0]):
             area = gt[t].sum((1, 2))
-            seen = area >= min_px
+            seen = np.flatnonzero(area >= min_px)
             cy = (gt[t] * yy).sum((1, 2)) / np.maximum(area, 1)
             cx = (gt[t] * xx).sum((1, 2)) / np.maximum(area, 1)
             centres = np.stack([cy, cx], -1)[seen]
             n_obj += len(centres)
-            n_match += match_frame(centres, pos[t][active[t]], tol)
+            on = np.flatnonzero(active[t])
+            # object (its index in the episode) -> the particle index that holds it
+            holder = {int(seen[i]): int(ids[t][on[j]])
+                      for i, j in match_pairs(centres, pos[t][on], tol)}
+            n_match += len(holder)
+            both = holder.keys() & holder_before.keys()
+            n_pairs += len(both)
+            n_kept += sum(holder[o] == holder_before[o] for o in both)
+            holder_before = holder
             active_total += int(active[t].sum())
             true_fg = gt[t].any(0)
             pred_fg = fg[t] > 0.5
@@ -151,6 +174,8 @@ def object_discovery(model, data: str | Path, split: str = "test", max_episodes:
         n_frames += gt.shape[0]
     if n_frames == 0:
         raise DiscoveryUnavailable(f"{data}: split {split!r} has no frames")
-    return Discovery(found=n_match / max(n_obj, 1), fg_iou=inter / max(union, 1.0), objects=n_obj,
+    return Discovery(found=n_match / max(n_obj, 1), fg_iou=inter / max(union, 1.0),
+                     kept=n_kept / n_pairs if n_pairs else None, kept_pairs=n_pairs,
+                     objects=n_obj,
                      matched=n_match, active_per_frame=active_total / n_frames,
                      objects_per_frame=n_obj / n_frames, frames=n_frames, tol_px=tol)

@@ -422,6 +422,9 @@ def format_table(results: dict) -> str:
                      f"have an active particle within {d['tol_px']:g} px; foreground IoU "
                      f"{d['fg_iou']:.3f}; {d['active_per_frame']:.1f} active particles per frame "
                      f"for {d['objects_per_frame']:.1f} objects")
+        if d.get("kept") is not None:
+            lines.append(f"  {100 * d['kept']:.1f}% of the objects found in consecutive frames "
+                         "kept their particle")
     for note in results.get("notes", []):
         lines.append(f"note: {note}")
     return "\n".join(lines)
