@@ -36,17 +36,13 @@ def test_met_needs_both_metrics_above_copy_last_and_nine_tenths_found(ttq):
     assert not ttq.met({**row, "psnr": 18.0})
     assert not ttq.met({**row, "found": 0.89})
     assert not ttq.met({**row, "found": None})  # a model without particles
-    line = ttq.format_row({**row, "world": "sprites", "size": 32, "step": 700, "train_min": 10.0,
-                           "cpu_min": 16.0, "val_elbo": 6.2, "active": 4.8, "objects": 3.9,
-                           "fg_iou": 0.43, "kept": 0.63})
+    old_row = {**row, "world": "sprites", "size": 32, "step": 700, "train_min": 10.0,
+               "cpu_min": 16.0, "val_elbo": 6.2, "active": 4.8, "objects": 3.9, "fg_iou": 0.43}
+    line = ttq.format_row({**old_row, "kept": 0.63})
     assert line.startswith("| sprites | 32 | 700 |") and "90%" in line and line.endswith("| yes |")
     assert line.count("|") == ttq.HEADER.count("|") and "| 90% | 63% | 4.8 / 3.9 |" in line
     # rows written before the kept column existed still print
-    assert "| 90% | n/a | 4.8 / 3.9 |" in ttq.format_row({**row, "world": "sprites", "size": 32,
-                                                          "step": 700, "train_min": 10.0,
-                                                          "cpu_min": 16.0, "val_elbo": 6.2,
-                                                          "active": 4.8, "objects": 3.9,
-                                                          "fg_iou": 0.43})
+    assert "| 90% | n/a | 4.8 / 3.9 |" in ttq.format_row(old_row)
 
 
 def test_reconstruction_scores_are_those_of_the_predicted_frames(ttq, tmp_path):

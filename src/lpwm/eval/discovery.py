@@ -2,7 +2,7 @@
 
 For datasets whose generator can redraw each object's pixels (`object_masks(states, meta,
 image_size)` in its module: balls, sprites, physics2d, obj3d), every test frame is encoded with
-the posterior means and rendered, and two numbers come out:
+the posterior means and rendered, and three numbers come out:
 
 - ``found``: the share of visible ground-truth objects (object x frame, at least `min_pixels`
   visible pixels) matched one-to-one (Hungarian, per frame) to an active particle within
@@ -13,8 +13,7 @@ the posterior means and rendered, and two numbers come out:
 - ``kept``: of the objects found in two consecutive frames, the share held by the same particle
   (index) in both. Particles are tied to the proposal patch they come from (paper Sec. 3), so an
   object that crosses into another patch is often handed to another particle, and the dynamics
-  must then switch one particle off and another on where the object is: a low share means
-  predictions that blur or lose the objects even when every frame's objects are found.
+  must then predict one particle switching off and another switching on where the object is.
 
     res = object_discovery(model, "data/sprites", split="test")
     res.found, res.fg_iou
