@@ -110,6 +110,53 @@ def test_static_steps_give_every_frame_the_static_loss_first(tmp_path):
         standin_config(static_steps=-1)
 
 
+def test_static_share_counts_the_stage_as_a_share_of_the_run_and_never_restarts(tmp_path):
+    """train.static_share: the stage holds while the run's progress (steps here) is below the
+    share; the step it ended at goes into the checkpoints, so that a resumed run with more
+    steps (whose progress starts lower again) does not go back into it."""
+    model = _StandInRecordingStatic()
+    cfg = standin_config(steps=6, static_share=0.5)
+    static_n = cfg.model.world.horizon + 1
+    make_trainer(tmp_path / "a", cfg, model=model).fit()
+    assert [n for n, _ in model.seen] == [static_n] * 3 + [1] * 3  # 0/6, 1/6, 2/6 < 0.5
+    notes = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    ended = [r for r in notes if r.get("kind") == "note" and "static stage" in str(r)]
+    assert len(ended) == 1 and "step 3" in json.dumps(ended[0])
+    model.seen.clear()
+    make_trainer(tmp_path / "a", resume=True, model=model, steps=20).fit()  # 6/20 < 0.5
+    assert [n for n, _ in model.seen] == [1] * 14
+    with pytest.raises(ConfigError, match="static_share=1.0 must be in"):
+        standin_config(static_share=1.0)
+
+
+def test_static_share_follows_the_time_budget():
+    """With train.max_minutes the share is one of the budget's time, whatever the steps."""
+    from lpwm.train.recipe import StaticStage, run_progress
+
+    cfg = standin_config(steps=10_000, static_share=0.25, max_minutes=2.0)
+    stage = StaticStage(cfg.train)
+    assert run_progress(cfg.train, 5, 60.0) == 0.5
+    assert stage.may_be_on(0) and stage.at(5, 29.0) and stage.ended_at is None
+    assert not stage.at(6, 31.0) and stage.ended_at == 6
+    assert not stage.at(7, 0.0) and not stage.may_be_on(7)  # a new clock does not bring it back
+    cfg.train.static_steps = 9
+    assert stage.at(7, 0.0) and stage.may_be_on(8) and not stage.may_be_on(9)
+
+
+def test_a_checkpoint_with_a_broken_static_end_names_the_field(tmp_path):
+    from lpwm.train.checkpoint import CheckpointError, CheckpointManager
+
+    make_trainer(tmp_path / "a", standin_config(steps=2, static_share=0.5)).fit()
+    state = CheckpointManager(tmp_path / "a" / "checkpoints").path("last") / "state.json"
+    meta = json.loads(state.read_text())
+    assert meta["static_ended_at"] == 1
+    for bad in ("3", -1, True):
+        meta["static_ended_at"] = bad
+        state.write_text(json.dumps(meta))
+        with pytest.raises(CheckpointError, match="state.json: field 'static_ended_at'"):
+            make_trainer(tmp_path / "a", resume=True, steps=4)
+
+
 def test_static_loss_has_no_dynamics_or_context_terms():
     """n_static_frames = T + 1: every frame's static ELBO, no dynamics KL, no context KL."""
     from dataclasses import replace

@@ -352,6 +352,11 @@ class TrainConfig:
     # (loss.n_static_frames = T + 1): the particles, background and appearance learn as in
     # single-image DLP before the dynamics and context losses start; 0 = off
     static_steps: int = 0
+    # the same static stage for the first share of the run, measured as train.lr_decay measures
+    # it (its steps, or train.max_minutes when that ends it first), on top of train.static_steps:
+    # with a time budget the stage scales with what the machine can do. Once over, it stays
+    # over when the run is resumed. 0 = off
+    static_share: float = 0.0
     # during the static stage, the dynamics and context modules learn too (loss.dyn_detached:
     # their KL terms on every transition, on detached particles), so that the dynamic ELBO
     # does not start from an untrained prior
@@ -364,6 +369,9 @@ class TrainConfig:
                 raise ConfigError(f"{prefix}.{name} must be >= 0")
         if self.lr <= 0:
             raise ConfigError(f"{prefix}.lr must be > 0")
+        if not 0.0 <= self.static_share < 1.0:
+            raise ConfigError(f"{prefix}.static_share={self.static_share} must be in [0, 1) (a "
+                              "fraction of the run; 0 = off)")
         if not 0.0 <= self.lr_decay <= 1.0:
             raise ConfigError(f"{prefix}.lr_decay={self.lr_decay} must be in [0, 1] (a fraction "
                               "of the run)")

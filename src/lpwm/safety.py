@@ -218,7 +218,7 @@ def safetensors_from_bytes(data: bytes, where: str,
 # JSON records
 
 _TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
-               dict: "an object", list: "a list"}
+               dict: "an object", list: "a list", type(None): "null"}
 
 
 def read_json_file(path: str | os.PathLike, error: type[Exception] = UnsafeInputError,

@@ -18,7 +18,14 @@ import torch
 from torch import nn
 
 from lpwm.config import LpwmConfig, TrainConfig
-from lpwm.train.checkpoint import CheckpointError, CheckpointManager, load_weights, resume_fields
+from lpwm.safety import get_field
+from lpwm.train.checkpoint import (
+    STATE_FILE,
+    CheckpointError,
+    CheckpointManager,
+    load_weights,
+    resume_fields,
+)
 
 # A checkpoint is "good" when its weights are finite and neither their RMS nor their largest
 # magnitude grew by more than these factors since the previous good checkpoint (or the start).
@@ -77,6 +84,7 @@ class Resumed:
     weights_ref: Optional[dict[str, float]]  # the health of the last good checkpoint
     rng: Optional[dict]  # this process's RNG state, or None (another number of processes)
     reseed: Optional[int]  # with rng None: the seed to start this process's streams from
+    static_ended: Optional[int] = None  # the step at which a train.static_share stage ended
 
 
 def load_last(ckpts: CheckpointManager, model: nn.Module, optimizer: torch.optim.Optimizer,
@@ -106,12 +114,18 @@ def load_last(ckpts: CheckpointManager, model: nn.Module, optimizer: torch.optim
     if isinstance(health, dict) and isinstance(health.get("ref"), dict):
         ref = {k: float(v) for k, v in health["ref"].items() if isinstance(v, (int, float))} or None
     data = dict(data)
+    where = str(ckpt.path / STATE_FILE)
+    static_ended = get_field(ckpt.meta, "static_ended_at", (int, type(None)), where,
+                             CheckpointError, default=None)
+    if static_ended is not None and static_ended < 0:
+        raise CheckpointError(f"{where}: field 'static_ended_at': expected a step >= 0 or null, "
+                              f"got {static_ended}")
     notes.append(f"resumed from {ckpt.path.name} (step {ckpt.step})")
     if ckpts.rebuilt:
         notes.append(f"{ckpts.index_path} was missing; rebuilt from the checkpoint folders")
     if saved_world == info.world_size and len(rngs) == saved_world:
         stream.load_state_dict(data)
-        return Resumed(ckpt.step, elapsed, ref, rngs[info.rank], None)
+        return Resumed(ckpt.step, elapsed, ref, rngs[info.rank], None, static_ended)
     # Another number of processes: the shards differ, so only an approximate continuation.
     per_rank = data["index"] * saved_world // info.world_size
     data["index"] = per_rank - per_rank % cfg.data.batch_size
@@ -119,7 +133,7 @@ def load_last(ckpts: CheckpointManager, model: nn.Module, optimizer: torch.optim
     notes.append(f"the checkpoint was written by {saved_world} process(es), this run has "
                  f"{info.world_size}: data order and noise continue approximately, not exactly")
     return Resumed(ckpt.step, elapsed, ref, None,
-                   cfg.train.seed + 1 + info.rank + 7919 * ckpt.step)
+                   cfg.train.seed + 1 + info.rank + 7919 * ckpt.step, static_ended)
 
 
 def weights_health(model: nn.Module) -> dict[str, float]:

@@ -45,6 +45,7 @@ from lpwm.train.checkpoint import CheckpointManager, capture_rng, restore_rng
 from lpwm.train.evaluation import as_float, seed_all, side_rng, validation_means
 from lpwm.train.monitor import HealthWatch, RunMonitor, image_grid
 from lpwm.train.recipe import (
+    StaticStage,
     cnn_memory_mode,
     loss_config_at,
     lr_factor,
@@ -190,14 +191,16 @@ class Trainer:
 
         self.step = 0
         self._elapsed_before = 0.0
-        rng, weights_ref = None, None
+        rng, weights_ref, static_ended = None, None, None
         if resume:  # before DDP copies the weights
             got = load_last(self.ckpts, self.model, self.optimizer, self.stream, self.cfg,
                             self.info, notes)
             self.step, self._elapsed_before, weights_ref, rng = (got.step, got.elapsed_s,
                                                                  got.weights_ref, got.rng)
+            static_ended = got.static_ended
             if got.reseed is not None:
                 seed_all(got.reseed)
+        self._static = StaticStage(tc, static_ended)
         self._guard = WeightGuard(self.model, weights_ref)
         # On the CPU the loss is checked before each backward pass (a non-finite loss can crash
         # it); reading a CPU scalar costs nothing, whereas on a GPU it would stall every step.
@@ -209,7 +212,7 @@ class Trainer:
         self._loss_module = forward
         if self.info.distributed:
             # the static stage's loss leaves the dynamics and context modules without gradients
-            unused = find_unused_parameters or (tc.static_steps > self.step)
+            unused = find_unused_parameters or self._static.may_be_on(self.step)
             self._ddp = DistributedDataParallel(
                 forward, device_ids=[self.device.index] if self._cuda else None,
                 find_unused_parameters=unused)
@@ -404,8 +407,17 @@ class Trainer:
             group["lr"], group["base_lr"] = lr, tc.lr
 
     def _loss_cfg_at(self, step: int) -> LossConfig:
-        """The loss config of optimizer step `step` (`lpwm.train.recipe.loss_config_at`)."""
-        return loss_config_at(self.cfg, step)
+        """The loss config of optimizer step `step` (`lpwm.train.recipe.loss_config_at`), in the
+        static stage or not (`StaticStage`: its share is judged on the clock agreed at the last
+        sync step, the same on every process); the end of a share-counted stage is noted."""
+        was_on = self._static.ended_at is None
+        static = self._static.at(step, self._fit_elapsed)
+        if was_on and self._static.ended_at is not None:
+            msg = (f"the static stage (train.static_share={self.cfg.train.static_share}) ended "
+                   f"at step {step}: the dynamic ELBO trains from here")
+            self.monitor.say(msg)
+            self.monitor.record("note", step, {"message": msg})
+        return loss_config_at(self.cfg, step, static)
 
     def _reset_window(self) -> None:
         self._win_losses: list[torch.Tensor] = []
@@ -525,6 +537,7 @@ class Trainer:
         good, health = self._guard.judge()
         meta = {"config": self.cfg.to_dict(), "rng": rngs, "data": self.stream.state_dict(),
                 "world_size": self.info.world_size, "elapsed_s": self._elapsed_before + elapsed,
+                "static_ended_at": self._static.ended_at,
                 "torch": torch.__version__, "health": health}
         val = val or {}
         path = self.ckpts.save(self.step, self.model.state_dict(), self.optimizer.state_dict(),
