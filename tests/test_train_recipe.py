@@ -121,7 +121,7 @@ def test_static_share_counts_the_stage_as_a_share_of_the_run_and_never_restarts(
     assert [n for n, _ in model.seen] == [static_n] * 3 + [1] * 3  # 0/6, 1/6, 2/6 < 0.5
     notes = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     ended = [r for r in notes if r.get("kind") == "note" and "static stage" in str(r)]
-    assert len(ended) == 1 and "step 3" in json.dumps(ended[0])
+    assert len(ended) == 1 and "after 3 steps" in json.dumps(ended[0])
     model.seen.clear()
     make_trainer(tmp_path / "a", resume=True, model=model, steps=20).fit()  # 6/20 < 0.5
     assert [n for n, _ in model.seen] == [1] * 14

@@ -22,7 +22,7 @@ def _tiny() -> LpwmConfig:
     M = 64 proposals (4x4 patches) of which the L = 12 most certain are rendered, 8-px glimpses
     decoded from 8x8, a background latent that is a coarse 8x8 map of 3 channels (each cell
     4x4 px; `bg_latent="map"`) decoded with two upsampling levels, D = 64, T = 4 (clips of 5
-    frames), a residual dynamics prior; trained with a static stage over the first half of the
+    frames), a residual dynamics prior; trained on batches of 4 clips with a static stage over the first half of the
     run (its steps or train.max_minutes, `train.static_share`; the dynamics learns on detached
     particles meanwhile), a dynamics KL whose transparency weight passes
     no gradient (`loss.dyn_kl_transp_grad=False`: particles do not switch off to avoid it), a
@@ -39,7 +39,7 @@ def _tiny() -> LpwmConfig:
     return LpwmConfig(model=ModelConfig(particles=p, world=w),
                       loss=LossConfig(beta_kl=0.08, beta_dyn=0.2, beta_obj=0.08,
                                       dyn_kl_transp_grad=False),
-                      data=DataConfig(batch_size=8),
+                      data=DataConfig(batch_size=4),
                       train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200,
                                         static_share=0.5, static_dynamics=True,
                                         transparency_warmup=100, lr_decay=0.2))

@@ -414,7 +414,7 @@ class Trainer:
         static = self._static.at(step, self._fit_elapsed)
         if was_on and self._static.ended_at is not None:
             msg = (f"the static stage (train.static_share={self.cfg.train.static_share}) ended "
-                   f"at step {step}: the dynamic ELBO trains from here")
+                   f"after {step} steps: the dynamic ELBO trains from here")
             self.monitor.say(msg)
             self.monitor.record("note", step, {"message": msg})
         return loss_config_at(self.cfg, step, static)
