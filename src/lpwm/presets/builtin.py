@@ -22,10 +22,10 @@ def _tiny() -> LpwmConfig:
     M = 64 proposals (4x4 patches) of which the L = 12 most certain are rendered, 8-px glimpses
     decoded from 8x8, a background latent that is a coarse 8x8 map of 3 channels (each cell
     4x4 px; `bg_latent="map"`) decoded with two upsampling levels, D = 64, T = 4 (clips of 5
-    frames), a residual dynamics prior; trained on batches of 4 clips with a static stage over the first half of the
-    run (its steps or train.max_minutes, `train.static_share`; the dynamics learns on detached
-    particles meanwhile), a dynamics KL whose transparency weight passes
-    no gradient (`loss.dyn_kl_transp_grad=False`: particles do not switch off to avoid it), a
+    frames), a residual dynamics prior; trained on batches of 4 clips with a static stage over
+    the first half of the run (its steps or train.max_minutes, `train.static_share`; the
+    dynamics learns on detached particles meanwhile), a dynamics KL whose transparency weight
+    passes no gradient (`loss.dyn_kl_transp_grad=False`: particles do not switch off to avoid it), a
     transparency warm-up of 100, PyTorch's default initialisation and a learning rate that
     falls to 0 over the last fifth of the run (steps or train.max_minutes). Pair it with
     `lpwm data make sprites --size 32` or any other 32x32 data."""

@@ -308,9 +308,10 @@ def read_state(state_path: Path) -> dict[str, Any]:
     return state
 
 
-def resume_fields(ckpt: Checkpoint) -> tuple[dict[str, Any], int, list, float]:
-    """(data position, world size, RNG states, elapsed seconds) of a checkpoint's state.json,
-    checked; CheckpointError naming the file and the field otherwise."""
+def resume_fields(ckpt: Checkpoint) -> tuple[dict[str, Any], int, list, float, int | None]:
+    """(data position, world size, RNG states, elapsed seconds, the step at which a
+    `train.static_share` stage ended or None) of a checkpoint's state.json, checked;
+    CheckpointError naming the file and the field otherwise."""
     where = str(ckpt.path / STATE_FILE)
     data = get_field(ckpt.meta, "data", dict, where, CheckpointError)
     for key in ("epoch", "index"):
@@ -320,7 +321,12 @@ def resume_fields(ckpt: Checkpoint) -> tuple[dict[str, Any], int, list, float]:
     if not all(isinstance(r, dict) for r in rngs):
         raise CheckpointError(f"{where}: field 'rng': expected a list of objects")
     elapsed = get_field(ckpt.meta, "elapsed_s", float, where, CheckpointError, default=0.0)
-    return data, world, rngs, float(elapsed)
+    static_ended = get_field(ckpt.meta, "static_ended_at", (int, type(None)), where,
+                             CheckpointError, default=None)
+    if static_ended is not None and static_ended < 0:
+        raise CheckpointError(f"{where}: field 'static_ended_at': expected a step >= 0 or null, "
+                              f"got {static_ended}")
+    return data, world, rngs, float(elapsed), static_ended
 
 
 # ---------------------------------------------------------------------------------------------

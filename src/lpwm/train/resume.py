@@ -18,14 +18,7 @@ import torch
 from torch import nn
 
 from lpwm.config import LpwmConfig, TrainConfig
-from lpwm.safety import get_field
-from lpwm.train.checkpoint import (
-    STATE_FILE,
-    CheckpointError,
-    CheckpointManager,
-    load_weights,
-    resume_fields,
-)
+from lpwm.train.checkpoint import CheckpointError, CheckpointManager, load_weights, resume_fields
 
 # A checkpoint is "good" when its weights are finite and neither their RMS nor their largest
 # magnitude grew by more than these factors since the previous good checkpoint (or the start).
@@ -101,7 +94,7 @@ def load_last(ckpts: CheckpointManager, model: nn.Module, optimizer: torch.optim
     except RuntimeError as e:
         raise CheckpointError(f"{ckpt.path} does not fit the model built from the run's "
                               f"config: {e}") from e
-    data, saved_world, rngs, elapsed = resume_fields(ckpt)
+    data, saved_world, rngs, elapsed, static_ended = resume_fields(ckpt)
     if ckpt.optim_state is not None:
         try:
             optimizer.load_state_dict(ckpt.optim_state)
@@ -114,12 +107,6 @@ def load_last(ckpts: CheckpointManager, model: nn.Module, optimizer: torch.optim
     if isinstance(health, dict) and isinstance(health.get("ref"), dict):
         ref = {k: float(v) for k, v in health["ref"].items() if isinstance(v, (int, float))} or None
     data = dict(data)
-    where = str(ckpt.path / STATE_FILE)
-    static_ended = get_field(ckpt.meta, "static_ended_at", (int, type(None)), where,
-                             CheckpointError, default=None)
-    if static_ended is not None and static_ended < 0:
-        raise CheckpointError(f"{where}: field 'static_ended_at': expected a step >= 0 or null, "
-                              f"got {static_ended}")
     notes.append(f"resumed from {ckpt.path.name} (step {ckpt.step})")
     if ckpts.rebuilt:
         notes.append(f"{ckpts.index_path} was missing; rebuilt from the checkpoint folders")
