@@ -46,3 +46,53 @@ def test_residual_prior_changes_follow_the_heads():
     s = _state()
     out = d(s, torch.randn(2, 3, 17, 7))
     torch.testing.assert_close(out.feat_mu, s.feat + 0.5)
+
+
+# ------------------------------------------------------------------ world.prior_base
+def _world(base: str):
+    from lpwm.config import ModelConfig
+    from lpwm.world_model import WorldModel
+
+    p = ParticleConfig(image_size=32, patch_size=8, n_particles=16, n_render=4, feat_dim=4,
+                       bg_feat_dim=6, obj_ch_mult=(1, 2), obj_ch_mult_prior=(1, 2),
+                       bg_ch_mult=(1, 1, 2), obj_base_ch=8, obj_final_cnn_ch=8, bg_base_ch=8,
+                       bg_final_cnn_ch=8, obj_res_from_fc=4, mlp_hidden_dim=32)
+    w = WorldConfig(horizon=3, dim=32, ctx_layers=1, ctx_heads=2, dyn_layers=1, dyn_heads=2,
+                    prior_residual=True, prior_base=base)
+    torch.manual_seed(0)
+    return WorldModel(ModelConfig(particles=p, world=w)).train()
+
+
+def _clip():
+    return torch.rand(2, 4, 3, 32, 32, generator=torch.Generator().manual_seed(3))
+
+
+def test_prior_base_mean_adds_the_change_to_the_previous_posterior_mean():
+    # untrained residual heads predict no change: the prior mean is its base
+    for base, field in (("mean", "{}_mu"), ("sample", "z_{}")):
+        torch.manual_seed(5)
+        out = _world(base)(_clip())
+        post = out.post
+        assert not torch.equal(post.bg_mu, post.z_bg)  # a sampled posterior
+        for name, prior in (("bg", out.dyn.bg_mu), ("feat", out.dyn.feat_mu),
+                            ("depth", out.dyn.depth_mu), ("scale", out.dyn.scale_mu),
+                            ("pos", out.dyn.pos_mu)):
+            torch.testing.assert_close(prior, getattr(post, field.format(name))[:, :-1],
+                                       msg=f"{base}: {name}")
+
+
+def test_prior_base_mean_keeps_the_dynamics_inputs_and_the_deterministic_forward():
+    x = _clip()
+    a, b = _world("mean"), _world("sample")
+    with torch.no_grad():
+        da, db = a(x, deterministic=True), b(x, deterministic=True)  # means are the samples
+    torch.testing.assert_close(da.dyn.bg_mu, db.dyn.bg_mu)
+    torch.testing.assert_close(da.dyn.pos_logvar, db.dyn.pos_logvar)
+
+
+def test_prior_base_is_checked():
+    import pytest
+
+    from lpwm.config import ConfigError
+    with pytest.raises(ConfigError, match="prior_base"):
+        WorldConfig(prior_base="posterior").validate("model.world")

@@ -91,15 +91,16 @@ def tiny_collate(items: list[dict]) -> Batch:
 
 def standin_config(steps: int = 6, **train) -> LpwmConfig:
     """The tiny preset with a 2-window batch, on the CPU, checkpointing every 2 steps, without
-    the preset's static stage and transparency warm-up (the stand-in has no particles) and with a
-    constant learning rate (runs of different lengths then take the same steps); `train` sets
-    TrainConfig fields."""
+    the preset's static stage, transparency warm-up and CNN memory mode (the stand-in has no
+    particles) and with a constant learning rate (runs of different lengths then take the same
+    steps); `train` sets TrainConfig fields."""
     cfg = get_preset("tiny")
     cfg.data.batch_size = 2
     cfg.train.steps, cfg.train.lr, cfg.train.device = steps, 1e-2, "cpu"
     cfg.train.static_steps = cfg.train.transparency_warmup = 0
     cfg.train.static_share = 0.0
     cfg.train.lr_decay = 0.0
+    cfg.train.cnn_memory = "auto"
     cfg.train.ckpt_every, cfg.train.log_every = 2, 1
     for k, v in train.items():
         setattr(cfg.train, k, v)

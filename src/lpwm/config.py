@@ -80,6 +80,11 @@ class ParticleConfig:
     # conv and a reshape, so that a textured background is
     # decoded from local latents instead of one global vector
     bg_latent: str = "vector"
+    # linear colour paths around the glimpse and background CNNs, whose GroupNorm hides a
+    # colour's level (lpwm.particles.rgb_skip; an lpwm option, off in the reference): "none",
+    # "zero" (every path starts at zero) or "identity" (a background map of 3 values per cell
+    # starts as the cells' colours, encoded and decoded; the glimpse paths start at zero)
+    rgb_skip: str = "none"
     scale_std: float = 0.3
     offset_std: float = 0.2
     obj_on_alpha: float = 0.01
@@ -114,6 +119,7 @@ class ParticleConfig:
         _choice(self, prefix, "latent_projection", ["mlp", "reference"])
         _choice(self, prefix, "bg_latent", ["vector", "map"])
         _choice(self, prefix, "init", ["reference", "torch"])
+        _choice(self, prefix, "rgb_skip", ["none", "zero", "identity"])
         if self.num_res_blocks < 1:
             raise ConfigError(f"{prefix}.num_res_blocks={self.num_res_blocks} must be >= 1")
         _decoder_levels(prefix, "obj", self.obj_res_from_fc, self.glimpse_size,
@@ -182,6 +188,11 @@ class WorldConfig:
     # training; the transparency stays absolute; predict_delta then adds nothing); not in the
     # reference, whose prior is absolute (position = patch origin + tanh(raw))
     prior_residual: bool = False
+    # what the change of the residual prior (and predict_delta's position) is added to in
+    # teacher-forced training: "sample" (the previous frame's posterior sample, which the
+    # dynamics also reads) or "mean" (its posterior mean; the prior then need not be broader
+    # than the posterior by the sample's noise). Rollouts always continue from means.
+    prior_base: str = "sample"
     action_dim: int = 0  # 0 = no action conditioning
     language_dim: int = 0  # 0 = no language conditioning
     language_max_len: int = 32
@@ -217,6 +228,7 @@ class WorldConfig:
             raise ConfigError(f"{prefix}.policy_goal_layers > 0 needs {prefix}.goal_condition=true "
                               f"and {prefix}.ctx_pool=none (per-particle latent actions)")
         _choice(self, prefix, "pos_embed", ["adaln", "additive"])
+        _choice(self, prefix, "prior_base", ["sample", "mean"])
         _choice(self, prefix, "text_encoder", ["minilm", "t5", "precomputed"])
 
 

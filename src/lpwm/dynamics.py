@@ -248,7 +248,8 @@ class DynamicsModule(LatentDynamicsBase):
                            depth_mu, depth_logvar, a, b, feat_mu, feat_logvar, bg_mu, bg_logvar)
 
     def forward(self, state: ParticleState, z_context: torch.Tensor,
-                cache: Optional[KVCache] = None, last_only: bool = False) -> DynamicsOut:
+                cache: Optional[KVCache] = None, last_only: bool = False,
+                base: Optional[ParticleState] = None) -> DynamicsOut:
         """Teacher-forced prior: frames 0..T-1 in, predictions for frames 1..T out.
 
         state: [B*V, T, M, ·] particles, bg [B*V, T, d_bg] (`lpwm.types.ParticleState`);
@@ -256,10 +257,12 @@ class DynamicsModule(LatentDynamicsBase):
         j = the latent action j -> j+1. T <= horizon. cache: an empty `KVCache`
         to fill for `step`. Returns `DynamicsOut` whose index j is the prior of frame j+1;
         with last_only only the prior after the last frame (time axis of length 1, equal to
-        ``forward(...).last()``; rollouts past the window).
+        ``forward(...).last()``; rollouts past the window). base: what the residual prior's
+        changes are added to (`WorldConfig.prior_base`), shaped as state; default state.
         """
         h = self.backbone(self.particle_tokens(state), z_context, cache, last_only)
-        return self.decode(h, state[:, -1:] if last_only else state)
+        base = state if base is None else base
+        return self.decode(h, base[:, -1:] if last_only else base)
 
     def step(self, state: ParticleState, z_context: torch.Tensor, cache: KVCache) -> DynamicsOut:
         """`forward` for one new frame (state [B*V, 1, ...]) after the frames held in `cache`

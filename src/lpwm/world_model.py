@@ -128,17 +128,18 @@ class WorldModel(nn.Module):
         read detached particles (no gradient from them into the particle encoder)."""
         post = self.encode(x, deterministic)
         state = post.state
+        base = post.mean_state if self.cfg.world.prior_base == "mean" else state
         rend = self.decode_selected(state, post.render_idx)
         if not self.dynamic:
             ch = chamfer(post.anchor.flatten(0, 1), post.kp.flatten(0, 1)).reshape(x.shape[:2])
             return WorldOutput(post=post, rec=rend.rec, render=rend, chamfer_kp=ch)
         goal_proj = self.goal_projection(goal) if goal is not None else None
         if detach_dynamics:
-            state = state.detach()
+            state, base = state.detach(), base.detach()
             goal_proj = goal_proj.detach() if goal_proj is not None else None
         ctx = self.context(state, actions=actions, lang=lang, goal_proj=goal_proj)
         z_ctx = sample_gauss(ctx.post_mu, ctx.post_logvar, deterministic)
-        dyn = self.dynamics(state[:, :-1], z_ctx[:, 1:])
+        dyn = self.dynamics(state[:, :-1], z_ctx[:, 1:], base=base[:, :-1])
         return WorldOutput(post=post, rec=rend.rec, render=rend, ctx=ctx, dyn=dyn, z_context=z_ctx,
                            goal_proj=goal_proj)
 

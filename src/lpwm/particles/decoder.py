@@ -25,6 +25,7 @@ from torch import nn
 from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNDecoder
 from lpwm.nn.layers import mlp2
+from lpwm.particles.rgb_skip import ColourOut
 from lpwm.particles.spatial import run_cnn
 from lpwm.types import ParticleState
 
@@ -66,9 +67,14 @@ class GlimpseDecoder(_LatentToMap):
         self.cnn = CNNDecoder(self.channels, cfg.obj_base_ch, cfg.obj_ch_mult[:n_up + 1],
                               out_ch=cfg.channels + 1, pad_mode="replicate", **cfg.cnn_blocks())
         self.normalize_rgb = cfg.normalize_rgb
+        self.rgb_skip = ColourOut(self.channels, cfg.channels + 1) if cfg.rgb_skip != "none" else None
+        self.size = (s, s)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        out = _decoder_cnn(self.cnn, super().forward(z))
+        h = super().forward(z)
+        out = _decoder_cnn(self.cnn, h)
+        if self.rgb_skip is not None:
+            out = out + self.rgb_skip(h, self.size)
         alpha = torch.sigmoid(out[:, :1])
         rgb = torch.tanh(out[:, 1:]) if self.normalize_rgb else torch.sigmoid(out[:, 1:])
         return torch.cat([alpha, rgb], 1)
@@ -89,9 +95,16 @@ class BackgroundDecoder(nn.Module):
                               cfg.bg_ch_mult[:n_up + 1], out_ch=cfg.channels, pad_mode="replicate",
                               **cfg.cnn_blocks())
         self.normalize_rgb = cfg.normalize_rgb
+        ident = cfg.rgb_skip == "identity" and self.latent_to_feat_map.from_latent_lin is None
+        self.rgb_skip = (ColourOut(self.latent_to_feat_map.channels, cfg.channels, identity=ident)
+                         if cfg.rgb_skip != "none" else None)
+        self.size = (cfg.image_size, cfg.image_size)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        out = _decoder_cnn(self.cnn, self.latent_to_feat_map(z))
+        h = self.latent_to_feat_map(z)
+        out = _decoder_cnn(self.cnn, h)
+        if self.rgb_skip is not None:
+            out = out + self.rgb_skip(h, self.size)
         return torch.tanh(out) if self.normalize_rgb else torch.sigmoid(out)
 
 

@@ -21,6 +21,7 @@ from torch import nn
 from lpwm.config import ParticleConfig
 from lpwm.nn.cnn import CNNEncoder
 from lpwm.nn.layers import mlp2
+from lpwm.particles.rgb_skip import PooledColour, background_identity, masked_cell_colour
 from lpwm.particles.spatial import (
     extract_glimpses,
     extract_patches,
@@ -141,12 +142,17 @@ class AppearanceEncoder(nn.Module):
         self.cfg = cfg
         self.cnn, cells = _glimpse_cnn(cfg)
         build_map_to_latent(self, cfg, cfg.obj_final_cnn_ch, cells, cfg.feat_dim)
+        self.rgb_skip = (PooledColour(cfg.channels, cfg.glimpse_map_side, cfg.feat_dim,
+                                      self.to_latent is not None) if cfg.rgb_skip != "none" else None)
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor, scale_logit: torch.Tensor):
         n, k = pos.shape[:2]
         gl = extract_glimpses(x, pos, torch.sigmoid(scale_logit), self.cfg.glimpse_size, "border")
-        f = run_cnn(self.cnn, gl.reshape(n * k, *gl.shape[2:]))
-        return gl, map_to_latent(self, f).float().reshape(n, k, -1)
+        flat = gl.reshape(n * k, *gl.shape[2:])
+        feat = map_to_latent(self, run_cnn(self.cnn, flat)).float()
+        if self.rgb_skip is not None:
+            feat = feat + self.rgb_skip(flat)
+        return gl, feat.reshape(n, k, -1)
 
 
 class BackgroundEncoder(nn.Module):
@@ -162,9 +168,17 @@ class BackgroundEncoder(nn.Module):
         cells = cfg.bg_map_side ** 2
         build_map_to_latent(self, cfg, cfg.bg_final_cnn_ch, cells, cfg.bg_feat_dim,
                             background=True)
+        self.side = cfg.bg_map_side
+        ident = background_identity(cfg.normalize_rgb) if cfg.rgb_skip == "identity" else None
+        self.rgb_skip = (PooledColour(cfg.channels + 1, self.side, cfg.bg_feat_dim,
+                                      self.to_latent is not None, identity=ident)
+                         if cfg.rgb_skip != "none" else None)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return map_to_latent(self, run_cnn(self.bg_cnn_enc, x * mask)).float()
+        mu = map_to_latent(self, run_cnn(self.bg_cnn_enc, x * mask)).float()
+        if self.rgb_skip is not None:
+            mu = mu + self.rgb_skip.project(masked_cell_colour(x, mask, self.side))
+        return mu
 
 
 @torch.no_grad()

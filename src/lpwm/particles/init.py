@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from torch import nn
 
+from lpwm.particles.rgb_skip import ColourOut, PooledColour
+
 FG_STD = 0.02
 BG_STD = 0.005
 
@@ -31,6 +33,9 @@ def reference_conv_init(encoder: nn.Module, decoder: nn.Module) -> None:
         _normal_convs(part, FG_STD)
     for part in (encoder.bg_encoder, decoder.bg_dec):
         _normal_convs(part, BG_STD)
+    for part in list(encoder.modules()) + list(decoder.modules()):
+        if isinstance(part, (PooledColour, ColourOut)):  # `rgb_skip` keeps its own start
+            part.reset()
     last = encoder.prior_encoder.enc.conv_out
     nn.init.constant_(last.weight, -FG_STD)
     if last.bias is not None:

@@ -101,6 +101,13 @@ class ParticleEncoding:
                                             else None) for f in fields(self)})
 
     @property
+    def mean_state(self) -> ParticleState:
+        """`state` with the posterior means in place of the samples (the transparency, a Beta
+        variable, stays `z_transp`)."""
+        return ParticleState(pos=self.pos_mu, scale=self.scale_mu, transp=self.z_transp,
+                             depth=self.depth_mu, feat=self.feat_mu, bg=self.bg_mu)
+
+    @property
     def state(self) -> ParticleState:
         """The values used downstream (`z_*`) as a `ParticleState` (fields [N, K, ·] here,
         [B, F, K, ·] from `WorldModel.encode`)."""

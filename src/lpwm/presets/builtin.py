@@ -26,8 +26,10 @@ def _tiny() -> LpwmConfig:
     the first half of the run (its steps or train.max_minutes, `train.static_share`; the
     dynamics learns on detached particles meanwhile), a dynamics KL whose transparency weight
     passes no gradient (`loss.dyn_kl_transp_grad=False`: particles do not switch off to avoid it), a
-    transparency warm-up of 100, PyTorch's default initialisation and a learning rate that
-    falls to 0 over the last fifth of the run (steps or train.max_minutes). Pair it with
+    transparency warm-up of 100, PyTorch's default initialisation, a learning rate that
+    falls to 0 over the last fifth of the run (steps or train.max_minutes), and CNNs that keep
+    every activation for backward (`train.cnn_memory=keep`: about a tenth less time per step
+    than "lean" at this size, where memory is small; the same gradients). Pair it with
     `lpwm data make sprites --size 32` or any other 32x32 data."""
     p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=12, anchor_s=0.25,
                        feat_dim=4, bg_latent="map", bg_feat_dim=192, obj_res_from_fc=8,
@@ -42,7 +44,8 @@ def _tiny() -> LpwmConfig:
                       data=DataConfig(batch_size=4),
                       train=TrainConfig(steps=2000, lr=1e-3, log_every=10, ckpt_every=200,
                                         static_share=0.5, static_dynamics=True,
-                                        transparency_warmup=100, lr_decay=0.2))
+                                        transparency_warmup=100, lr_decay=0.2,
+                                        cnn_memory="keep"))
 
 
 def _tiny_v1() -> LpwmConfig:
