@@ -18,16 +18,14 @@ P = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=8, anch
                    obj_res_from_fc=8, mlp_hidden_dim=32, bg_latent="map", bg_feat_dim=192,
                    init="torch")
 W = WorldConfig(horizon=2, dim=32, ctx_layers=1, ctx_heads=2, dyn_layers=1, dyn_heads=2)
+CLIP = torch.rand(2, 3, 3, 32, 32, generator=torch.Generator().manual_seed(1))
 
 
 def _model(**particles) -> WorldModel:
+    """The small model above with `particles` changed, from seed 0, in eval mode."""
+    cfg = ModelConfig(particles=dataclasses.replace(P, **particles), world=W)
     torch.manual_seed(0)
-    return WorldModel(ModelConfig(particles=dataclasses.replace(P, **particles), world=W)).eval()
-
-
-def _frames(b=2, f=3):
-    g = torch.Generator().manual_seed(1)
-    return torch.rand(b, f, 3, 32, 32, generator=g)
+    return WorldModel(cfg).eval()
 
 
 def test_groupnorm_hides_a_uniform_colours_level_without_the_path():
@@ -55,7 +53,7 @@ def test_the_paths_start_at_zero_so_the_model_computes_what_it_would_without_the
     assert set(plain.state_dict()) <= set(with_skip.state_dict())
     assert all(with_skip.state_dict()[k].abs().sum() == 0 for k in extra)
     with_skip.load_state_dict(plain.state_dict(), strict=False)
-    x = _frames()
+    x = CLIP
     a, b = with_skip(x, deterministic=True), plain(x, deterministic=True)
     assert torch.equal(a.rec, b.rec)
     assert torch.equal(a.post.bg_mu, b.post.bg_mu) and torch.equal(a.post.feat_mu, b.post.feat_mu)
@@ -73,7 +71,7 @@ def test_reference_initialisation_keeps_the_paths_start():
 
 def test_every_path_gets_a_gradient():
     m = _model(rgb_skip="zero").train()
-    out = m(_frames(), deterministic=False)
+    out = m(CLIP, deterministic=False)
     out.rec.square().mean().backward()
     names = [n for n, p in m.named_parameters() if ".rgb_skip." in n and p.grad is not None
              and p.grad.abs().sum() > 0]
