@@ -83,7 +83,7 @@ def test_masked_cell_colour_is_the_mean_of_the_unmasked_pixels():
     x = torch.rand(2, 3, 8, 8)
     mask = (torch.rand(2, 1, 8, 8) > 0.3).float()
     mask[0, :, :4, :4] = 0  # cell (0, 0) of image 0 fully masked
-    cells = masked_cell_colour(x, mask, 2)
+    cells = masked_cell_colour(x * mask, mask, 2)
     assert cells.shape == (2, 4, 2, 2)
     i, j = 1, 1
     m = mask[1, 0, 4:, 4:]

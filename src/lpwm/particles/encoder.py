@@ -175,9 +175,10 @@ class BackgroundEncoder(nn.Module):
                          if cfg.rgb_skip != "none" else None)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        mu = map_to_latent(self, run_cnn(self.bg_cnn_enc, x * mask)).float()
+        masked = x * mask
+        mu = map_to_latent(self, run_cnn(self.bg_cnn_enc, masked)).float()
         if self.rgb_skip is not None:
-            mu = mu + self.rgb_skip.project(masked_cell_colour(x, mask, self.side))
+            mu = mu + self.rgb_skip.project(masked_cell_colour(masked, mask, self.side))
         return mu
 
 

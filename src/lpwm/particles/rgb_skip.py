@@ -73,12 +73,12 @@ class PooledColour(nn.Module):
         return self.proj(cells).flatten(1) if self.map_cells else self.proj(cells.flatten(1))
 
 
-def masked_cell_colour(x: torch.Tensor, mask: torch.Tensor, side: int) -> torch.Tensor:
+def masked_cell_colour(masked: torch.Tensor, mask: torch.Tensor, side: int) -> torch.Tensor:
     """The mean colour of each cell's unmasked pixels and the cell's unmasked share:
-    x [N, C, H, W], mask [N, 1, H, W] in [0, 1] -> [N, C + 1, side, side] (a fully masked
-    cell has colour 0)."""
+    masked = x * mask [N, C, H, W], mask [N, 1, H, W] in [0, 1] -> [N, C + 1, side, side] (a
+    fully masked cell has colour 0)."""
     cover = F.adaptive_avg_pool2d(mask.float(), side)
-    colour = F.adaptive_avg_pool2d((x * mask).float(), side) / cover.clamp_min(1e-3)
+    colour = F.adaptive_avg_pool2d(masked.float(), side) / cover.clamp_min(1e-3)
     return torch.cat([colour, cover], 1)
 
 
