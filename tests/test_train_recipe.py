@@ -58,6 +58,41 @@ def test_transparency_warmup_holds_back_only_the_head_for_n_steps(tmp_path):
         make_trainer(tmp_path / "b", standin_config(transparency_warmup=2))  # the plain stand-in
 
 
+
+class _StandInRecordingHead(_StandInWithTransparency):
+    """Records, at each loss call, a copy of the transparency head's final weight."""
+
+    def __init__(self):
+        super().__init__()
+        self.heads: list[torch.Tensor] = []
+
+    def compute_loss(self, batch, loss_cfg, warmup: bool = False):
+        self.heads.append(self.encoder.particle_attribute_enc.obj_on_head[2].weight.detach().clone())
+        return super().compute_loss(batch, loss_cfg, warmup)
+
+
+def test_transparency_static_holds_the_head_back_through_the_static_stage(tmp_path):
+    """train.transparency_static: the head gets no update while the share-counted static stage
+    lasts (steps 0-2 of 6 at static_share=0.5), then trains; the end note says so."""
+    torch.manual_seed(0)
+    model = _StandInRecordingHead()
+    make_trainer(tmp_path / "a", standin_config(steps=6, static_share=0.5, transparency_static=True),
+                 model=model).fit()
+    start = model.heads[0]
+    # the weights seen at the start of steps 0..5: unchanged through step 3's start, then moving
+    assert [torch.equal(h, start) for h in model.heads] == [True] * 4 + [False] * 2
+    records = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    ended = [r for r in records if r.get("kind") == "note" and "static stage" in str(r)]
+    assert len(ended) == 1 and "transparency head" in json.dumps(ended[0])
+    # with a step-counted stage and a longer warm-up, the longer of the two holds
+    torch.manual_seed(0)  # a head whose ReLU layer is not dead on the constant input
+    model = _StandInRecordingHead()
+    make_trainer(tmp_path / "b", standin_config(steps=5, static_steps=1, transparency_warmup=3,
+                                                transparency_static=True), model=model).fit()
+    assert [torch.equal(h, model.heads[0]) for h in model.heads] == [True] * 4 + [False]
+    with pytest.raises(ConfigError, match="transparency_static=true .* there is none"):
+        standin_config(transparency_static=True)
+
 # ------------------------------------------------------------------ train.context_kl_warmup
 
 

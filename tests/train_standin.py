@@ -99,6 +99,7 @@ def standin_config(steps: int = 6, **train) -> LpwmConfig:
     cfg.train.steps, cfg.train.lr, cfg.train.device = steps, 1e-2, "cpu"
     cfg.train.static_steps = cfg.train.transparency_warmup = 0
     cfg.train.static_share = 0.0
+    cfg.train.transparency_static = False
     cfg.train.lr_decay = 0.0
     cfg.train.cnn_memory = "auto"
     cfg.train.ckpt_every, cfg.train.log_every = 2, 1

@@ -41,16 +41,19 @@ def cnn_memory_mode(tc: TrainConfig) -> str:
 
 def transparency_head(model: nn.Module) -> list[nn.Parameter]:
     """The parameters of the final layer of the particle encoder's transparency head
-    (`encoder.particle_attribute_enc.obj_on_head[2]`), held back by `train.transparency_warmup`."""
+    (`encoder.particle_attribute_enc.obj_on_head[2]`), held back by `train.transparency_warmup`
+    and `train.transparency_static`."""
     try:
         layer = model.encoder.particle_attribute_enc.obj_on_head[2]
     except (AttributeError, IndexError, TypeError):
-        raise ConfigError(f"train.transparency_warmup > 0 needs a particle model "
+        raise ConfigError(f"train.transparency_warmup > 0 (or train.transparency_static) needs "
+                          f"a particle model "
                           f"(encoder.particle_attribute_enc.obj_on_head[2]); "
                           f"{type(model).__name__} has none") from None
     params = [p for p in layer.parameters() if p.requires_grad]
     if not params:
-        raise ConfigError("train.transparency_warmup > 0: the transparency head has no trainable parameters")
+        raise ConfigError("train.transparency_warmup > 0 (or train.transparency_static): the "
+                          "transparency head has no trainable parameters")
     return params
 
 

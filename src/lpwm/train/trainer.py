@@ -7,7 +7,8 @@
 Optimisation follows docs/reference.md §7: Adam with the config's lr, betas, eps and weight decay,
 no scheduler, no clipping. The first `train.warmup_steps` optimizer steps call the loss with
 `warmup=True` (docs/reference.md §4, "Warmup"). During the first `train.transparency_warmup` steps
-the final layer of the encoder's transparency head gets no update (its gradient is dropped).
+the final layer of the encoder's transparency head gets no update (its gradient is dropped), and
+with `train.transparency_static` for as long as the static stage lasts too.
 One optimizer step averages the gradients of `train.grad_accum` micro-batches of
 `data.batch_size` windows on every process; under DDP the gradients are all-reduced once per
 optimizer step.
@@ -169,7 +170,9 @@ class Trainer:
                             "warmup) method")
         if tc.init_from and not resume:
             init_weights(self.model, tc.init_from, notes)
-        self._held_back = transparency_head(self.model) if tc.transparency_warmup > 0 else []
+        holds = tc.transparency_warmup > 0 or tc.transparency_static
+        self._held_back = transparency_head(self.model) if holds else []
+        self._step_static = False  # whether the step being trained is in the static stage
         self.optimizer = torch.optim.Adam(
             [p for p in self.model.parameters() if p.requires_grad], lr=tc.lr,
             betas=tuple(tc.adam_betas), eps=tc.adam_eps, weight_decay=tc.weight_decay)
@@ -225,7 +228,9 @@ class Trainer:
             self.monitor.say(note)
             self.monitor.record("note", self.step, {"message": note})
         self._reset_window()
-        self._health = HealthWatch(grace=max(200, tc.transparency_warmup + 100),
+        held_until = max(tc.transparency_warmup,
+                         tc.static_steps if tc.transparency_static else 0)
+        self._health = HealthWatch(grace=max(200, held_until + 100),
                                    n_render=getattr(self.cfg.model.particles, "n_render", None))
         self._last_log: dict[str, float] = {}
         self._sigterm = False
@@ -390,13 +395,19 @@ class Trainer:
             losses.append(loss.detach().float())
             for k, v in logs.items():
                 logs_sum[k] = logs_sum.get(k, 0.0) + v
-        if self.step < self.cfg.train.transparency_warmup:
+        if self._head_held():
             for p in self._held_back:  # Adam skips parameters without a gradient
                 p.grad = None
         self._set_lr()
         self.optimizer.step()
         mean = losses[0] if accum == 1 else torch.stack(losses).mean()
         return mean, {k: v / accum for k, v in logs_sum.items()}
+
+    def _head_held(self) -> bool:
+        """Whether this step holds the transparency head back (`train.transparency_warmup`, and
+        the static stage with `train.transparency_static`)."""
+        tc = self.cfg.train
+        return self.step < tc.transparency_warmup or (tc.transparency_static and self._step_static)
 
     def _set_lr(self) -> None:
         """This step's learning rate (`train.lr_decay`); each group keeps `train.lr` as
@@ -411,10 +422,14 @@ class Trainer:
         static stage or not (`StaticStage`: its share is judged on the clock agreed at the last
         sync step, the same on every process); the end of a share-counted stage is noted."""
         was_on = self._static.ended_at is None
-        static = self._static.at(step, self._fit_elapsed)
+        static = self._step_static = self._static.at(step, self._fit_elapsed)
         if was_on and self._static.ended_at is not None:
-            msg = (f"the static stage (train.static_share={self.cfg.train.static_share}) ended "
+            tc = self.cfg.train
+            msg = (f"the static stage (train.static_share={tc.static_share}) ended "
                    f"after {step} steps: the dynamic ELBO trains from here")
+            if tc.transparency_static:
+                msg += ", and the transparency head with it (train.transparency_static)"
+                self._health.grace = max(self._health.grace, step + 100)
             self.monitor.say(msg)
             self.monitor.record("note", step, {"message": msg})
         return loss_config_at(self.cfg, step, static)
@@ -506,7 +521,8 @@ class Trainer:
         self.monitor.record("train", self.step, values)
         self.monitor.scalars(self.step, values)
         self.monitor.show(values)
-        for message in self._health.check(self.step, values):
+        held = self._held_back and self._head_held()  # half-on by construction: nothing to say
+        for message in [] if held else self._health.check(self.step, values):
             self.monitor.say(message)
             self.monitor.record("note", self.step, {"message": message})
         self._last_log = values
