@@ -90,8 +90,11 @@ def test_transparency_static_holds_the_head_back_through_the_static_stage(tmp_pa
     make_trainer(tmp_path / "b", standin_config(steps=5, static_steps=1, transparency_warmup=3,
                                                 transparency_static=True), model=model).fit()
     assert [torch.equal(h, model.heads[0]) for h in model.heads] == [True] * 4 + [False]
-    with pytest.raises(ConfigError, match="transparency_static=true .* there is none"):
-        standin_config(transparency_static=True)
+    # without a static stage it holds nothing back
+    torch.manual_seed(0)
+    model = _StandInRecordingHead()
+    make_trainer(tmp_path / "c", standin_config(steps=2, transparency_static=True), model=model).fit()
+    assert [torch.equal(h, model.heads[0]) for h in model.heads] == [True, False]
 
 # ------------------------------------------------------------------ train.context_kl_warmup
 

@@ -359,7 +359,7 @@ class TrainConfig:
     # the same hold-back for as long as the static stage lasts (train.static_steps and
     # train.static_share), on top of train.transparency_warmup: with a time budget it scales
     # with the run. Against a background that explains the frames before the particles do
-    # (model.particles.rgb_skip=identity) and switches them off; needs a static stage
+    # (model.particles.rgb_skip=identity) and switches them off. Without a static stage: nothing
     transparency_static: bool = False
     # optimizer steps at the start of a run over which the context KL's weight rises linearly
     # (in ten stages) from 0 to beta_dyn * ctx_kl_scale, against an early collapse of the latent
@@ -393,10 +393,6 @@ class TrainConfig:
             raise ConfigError(f"{prefix}.lr_decay={self.lr_decay} must be in [0, 1] (a fraction "
                               "of the run)")
         _choice(self, prefix, "cnn_memory", ["auto", "lean", "keep", "recompute"])
-        if self.transparency_static and self.static_steps == 0 and self.static_share == 0:
-            raise ConfigError(f"{prefix}.transparency_static=true holds the transparency head "
-                              "back through the static stage, but there is none: set "
-                              f"{prefix}.static_share or {prefix}.static_steps > 0")
 
 
 @dataclass
