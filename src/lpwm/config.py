@@ -44,6 +44,10 @@ class ParticleConfig:
     patch_size: int = 8  # P, keypoint-proposal patch side
     n_particles: int = 64  # M = (H/P)^2 [n_kp_prior]
     n_render: int = 16  # L, particles kept (DLP) / rendered (LPWM) [n_kp_enc]
+    # an encoded frame's L particles chosen with non-maximum suppression: none within this
+    # many pixels of a lower-V one while others are left (lpwm.particles.selection; an lpwm
+    # option). 0 = the L smallest V (the reference)
+    render_nms: float = 0.0
     anchor_s: float = 0.25  # glimpse side as a fraction of the image
     feat_dim: int = 4  # d_obj [learned_feature_dim]
     bg_feat_dim: int = 4  # d_bg [learned_bg_feature_dim]
@@ -112,6 +116,8 @@ class ParticleConfig:
         if self.n_render > self.n_particles:
             raise ConfigError(f"{prefix}.n_render={self.n_render} must be <= "
                               f"{prefix}.n_particles={self.n_particles}")
+        if self.render_nms < 0:
+            raise ConfigError(f"{prefix}.render_nms={self.render_nms} must be >= 0 (pixels; 0 = off)")
         if not 0.0 < self.anchor_s <= 1.0:
             raise ConfigError(f"{prefix}.anchor_s={self.anchor_s} must be in (0, 1]")
         _choice(self, prefix, "pad_mode", ["zeros", "replicate", "reflect", "circular"])

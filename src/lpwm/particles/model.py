@@ -4,7 +4,8 @@
 the background, with the filtering scores); `ParticleDecoder` renders L of them. In single-image
 mode (`keep_all=False`) the encoder keeps only the L particles with the smallest V(z); in LPWM
 mode it keeps all M patch particles (the grid the context and dynamics work on) and the
-decoder renders the L with the smallest V(z) (encoded frames) or 1 - z_t (generated frames).
+decoder renders the L with the smallest V(z) (encoded frames; `model.particles.render_nms`
+spreads them: lpwm.particles.selection) or 1 - z_t (generated frames).
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from lpwm.particles.encoder import (
     KeypointProposals,
     background_mask,
 )
+from lpwm.particles.selection import render_selection
 from lpwm.particles.spatial import patch_centers
 from lpwm.types import ParticleState
 from lpwm.utils import sample_gauss
@@ -143,7 +145,8 @@ class ParticleEncoder(nn.Module):
         attr = self.particle_attribute_enc(x, kp)
         v_parts = torch.cat([var, attr["offset_logvar"]], -1).detach()
         v = v_parts.sum(-1)
-        top = torch.topk(v, n_render, dim=-1, largest=False).indices  # ascending V
+        top = render_selection(v, kp + attr["offset_mu"], n_render,
+                               2.0 * cfg.render_nms / cfg.image_size)  # ascending V
         a, b = beta_from_logit(attr["transp_logit"], self.log_min, self.log_max, cfg.transparency_param)
         per = dict(anchor=kp, offset_mu=attr["offset_mu"], offset_logvar=attr["offset_logvar"],
                    scale_mu=attr["scale_raw_mu"] + self.scale_anchor, scale_logvar=attr["scale_logvar"],
