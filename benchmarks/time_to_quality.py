@@ -148,9 +148,9 @@ def measure(model, data: Path, cfg, eval_episodes: int) -> dict:
     try:
         d = object_discovery(model, data, split="test", max_episodes=eval_episodes)
         row.update(found=d.found, kept=d.kept, fg_iou=d.fg_iou, active=d.active_per_frame,
-                   objects=d.objects_per_frame)
+                   objects=d.objects_per_frame, missed=d.missed)
     except (DiscoveryUnavailable, AttributeError):  # a model without particles (DVAE)
-        row.update(found=None, kept=None, fg_iou=None, active=None, objects=None)
+        row.update(found=None, kept=None, fg_iou=None, active=None, objects=None, missed=None)
     row["measure_s"] = round(time.monotonic() - t0, 1)
     return row
 

@@ -138,6 +138,9 @@ def test_object_discovery_counts_true_particles_and_nothing_else(tmp_path):
         assert res.fg_iou == pytest.approx(expect, abs=0.02)
         assert res.frames == 10 and res.objects > 0
         assert res.active_per_frame == pytest.approx(res.objects_per_frame if on else 0.0, abs=0.6)
+        # every sprite missed with its particles off lies under a rendered particle that is off
+        assert res.missed["off"] == pytest.approx(1.0 - expect, abs=0.02)
+        assert sum(res.missed.values()) == pytest.approx(1.0 - res.found)
     # each sprite keeps its particle from frame to frame: kept is 1
     res = discovery.object_discovery(_SplitOracle(eps, True), tmp_path / "d", split="test")
     assert res.kept == 1.0 and 0 < res.kept_pairs < res.matched
@@ -171,6 +174,18 @@ class _SplitOracle:
 
     def decode_selected(self, *args):
         return self._o.decode_selected(*args)
+
+
+def test_why_an_object_was_missed():
+    centre = np.array([10.0, 10.0])
+    rendered = np.array([[11.0, 10.0], [25.0, 25.0]])
+    every = np.concatenate([rendered, [[10.0, 12.0]]])
+    why = discovery._why_missed
+    assert why(centre, rendered, np.array([True, False]), every, 3.0) == "taken"
+    assert why(centre, rendered, np.array([False, True]), every, 3.0) == "off"
+    far = rendered + 8
+    assert why(centre, far, np.array([True, True]), np.concatenate([far, every[2:]]), 3.0) == "unrendered"
+    assert why(centre, far, np.array([True, True]), far, 3.0) == "none"
 
 
 def test_discovery_needs_a_generator_that_redraws(tmp_path):

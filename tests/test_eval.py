@@ -396,9 +396,12 @@ def test_eval_cli_discovery_matches_the_library(setup, tmp_path, capsys):
     rc = lpwm_main(["eval", str(run), "--data", str(data), "--cond", str(COND), "--pred", str(PRED),
                     "--out", str(out), "--no-progress", "--no-lpips", "--discovery"])
     assert rc == 0
-    assert "object discovery:" in capsys.readouterr().out
+    shown = capsys.readouterr().out
+    assert "object discovery:" in shown and "missed:" in shown  # this model misses most balls
     got = json.loads(out.read_text())["discovery"]
     model, _ = load_micro(run)
     expected = object_discovery(model, data, split="test")
-    assert got == pytest.approx(expected.to_dict())
+    want = expected.to_dict()
+    assert got.pop("missed") == pytest.approx(want.pop("missed"))
+    assert got == pytest.approx(want)
     assert got["objects"] > 0 and 0 <= got["found"] <= 1

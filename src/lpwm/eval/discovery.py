@@ -14,6 +14,11 @@ the posterior means and rendered, and three numbers come out:
   (index) in both. Particles are tied to the proposal patch they come from (paper Sec. 3), so an
   object that crosses into another patch is often handed to another particle, and the dynamics
   must then predict one particle switching off and another switching on where the object is.
+- ``missed``: why the objects not found were missed, as shares of all visible objects: an active
+  rendered particle was within `tol_px` but held another object (``"taken"``), a rendered
+  particle was there but off (``"off"``: the background explains the object), only a particle
+  that was not rendered was there (``"unrendered"``: the L slots went elsewhere, often to
+  several particles of one object), or no particle at all (``"none"``).
 
     res = object_discovery(model, "data/sprites", split="test")
     res.found, res.fg_iou
@@ -51,6 +56,7 @@ class Discovery:
     objects_per_frame: float
     frames: int
     tol_px: float
+    missed: Optional[dict] = None  # {"taken", "off", "unrendered", "none"}: shares of `objects`
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,10 +95,10 @@ def ground_truth(episode: Episode, view: int = 0) -> np.ndarray:
 @torch.no_grad()
 def particle_maps(model, frames: torch.Tensor, chunk: int = 16):
     """frames float [T, C, H, W] in [0, 1] -> positions [T, L, 2] (pixels, (y, x)), active
-    bool [T, L], foreground float [T, H, W] (1 - background mask) and particle indices int
-    [T, L] (of M) of the rendered particles."""
+    bool [T, L], foreground float [T, H, W] (1 - background mask), particle indices int
+    [T, L] (of M) of the rendered particles, and the positions [T, M, 2] of all particles."""
     h = frames.shape[-1]
-    pos, active, fg, ids = [], [], [], []
+    pos, active, fg, ids, every = [], [], [], [], []
     for i in range(0, frames.shape[0], chunk):
         x = frames[i:i + chunk][None]
         post = model.encode(x, deterministic=True)
@@ -105,7 +111,8 @@ def particle_maps(model, frames: torch.Tensor, chunk: int = 16):
         active.append((t > 0.5) & (mass >= 1.0))
         fg.append(1 - r.bg_mask[0, :, 0])
         ids.append(idx)
-    return tuple(torch.cat(v).cpu().numpy() for v in (pos, active, fg, ids))
+        every.append((post.z_pos[0] + 1) * h / 2 - 0.5)
+    return tuple(torch.cat(v).cpu().numpy() for v in (pos, active, fg, ids, every))
 
 
 def match_pairs(objects: np.ndarray, particles: np.ndarray, tol: float) -> list[tuple[int, int]]:
@@ -142,11 +149,12 @@ def object_discovery(model, data: str | Path, split: str = "test", max_episodes:
     min_px = int(min_pixels) if min_pixels is not None else max(1, round(3 * (size / 32) ** 2))
     n_obj = n_match = n_frames = n_pairs = n_kept = 0
     active_total, inter, union = 0, 0.0, 0.0
+    missed = dict.fromkeys(("taken", "off", "unrendered", "none"), 0)
     for entry in entries:
         ep = load_episode(Path(data) / entry["file"])
         gt = ground_truth(ep)  # [T, N, H, W]
         frames = torch.from_numpy(ep.frames[:, 0]).permute(0, 3, 1, 2).float().div(255).to(device)
-        pos, active, fg, ids = particle_maps(model, frames)
+        pos, active, fg, ids, every = particle_maps(model, frames)
         yy, xx = np.mgrid[0:size, 0:size]
         holder_before: dict[int, int] = {}
         for t in range(gt.shape[0]):
@@ -158,9 +166,12 @@ def object_discovery(model, data: str | Path, split: str = "test", max_episodes:
             n_obj += len(centres)
             on = np.flatnonzero(active[t])
             # object (its index in the episode) -> the particle index that holds it
-            holder = {int(seen[i]): int(ids[t][on[j]])
-                      for i, j in match_pairs(centres, pos[t][on], tol)}
+            pairs = match_pairs(centres, pos[t][on], tol)
+            holder = {int(seen[i]): int(ids[t][on[j]]) for i, j in pairs}
             n_match += len(holder)
+            matched = {i for i, _ in pairs}
+            for i in (i for i in range(len(centres)) if i not in matched):
+                missed[_why_missed(centres[i], pos[t], active[t], every[t], tol)] += 1
             both = holder.keys() & holder_before.keys()
             n_pairs += len(both)
             n_kept += sum(holder[o] == holder_before[o] for o in both)
@@ -177,4 +188,17 @@ def object_discovery(model, data: str | Path, split: str = "test", max_episodes:
                      kept=n_kept / n_pairs if n_pairs else None, kept_pairs=n_pairs,
                      objects=n_obj,
                      matched=n_match, active_per_frame=active_total / n_frames,
-                     objects_per_frame=n_obj / n_frames, frames=n_frames, tol_px=tol)
+                     objects_per_frame=n_obj / n_frames, frames=n_frames, tol_px=tol,
+                     missed={k: v / max(n_obj, 1) for k, v in missed.items()})
+
+
+def _why_missed(centre: np.ndarray, rendered: np.ndarray, active: np.ndarray,
+                every: np.ndarray, tol: float) -> str:
+    """Why an object at `centre` [2] was not matched: the nearest kind of particle within `tol`
+    among the rendered [L, 2] (active [L]) and all particles [M, 2] (`Discovery.missed`)."""
+    near = np.linalg.norm(rendered - centre, axis=-1) <= tol
+    if (near & active).any():
+        return "taken"
+    if near.any():
+        return "off"
+    return "unrendered" if (np.linalg.norm(every - centre, axis=-1) <= tol).any() else "none"

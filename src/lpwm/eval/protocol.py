@@ -425,6 +425,12 @@ def format_table(results: dict) -> str:
         if d.get("kept") is not None:
             lines.append(f"  {100 * d['kept']:.1f}% of the objects found in consecutive frames "
                          "kept their particle")
+        m = d.get("missed")
+        if m and sum(m.values()) > 0:
+            lines.append(f"  missed: {100 * m['off']:.1f}% under a rendered particle that is off, "
+                         f"{100 * m['unrendered']:.1f}% near a particle that is not rendered, "
+                         f"{100 * m['taken']:.1f}% near an active particle that holds another "
+                         f"object, {100 * m['none']:.1f}% with no particle near")
     for note in results.get("notes", []):
         lines.append(f"note: {note}")
     return "\n".join(lines)
