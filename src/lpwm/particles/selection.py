@@ -7,6 +7,9 @@ Why the option: at 32x32 with 4x4 proposal patches an object of 5-8 px spans sev
 and their proposals are all certain. In a `tiny` model trained 710 steps on the sprites world,
 47% of the 12 rendered particles sat within 2 px of another rendered one, while 13% of the
 sprites had a proposal within 3 px that was not rendered (so no particle could find them).
+Measured with a radius of 3 px (docs/training.md, "Time to quality"), it did not help: the
+sprites' particles all switched off after the static stage; more rendered particles
+(`n_render`) gave the slots to more objects instead.
 """
 from __future__ import annotations
 
