@@ -46,7 +46,8 @@ class HealthWatch:
             return [f"warning (step {step}): the particles have switched off ({on:.2g}{of} "
                     "rendered particles per frame have z_t > 0.5); the background explains the "
                     "frames and the particles get no training signal. Start again with a longer "
-                    "train.transparency_warmup (e.g. 300) or a lower loss.beta_obj (e.g. 0.02)."]
+                    "train.transparency_warmup (e.g. 300), train.transparency_static=true (held "
+                    "through the static stage) or a lower loss.beta_obj (e.g. 0.02)."]
         if state == "swallowed":
             return [f"warning (step {step}): the particles are on ({on:.2g}{of} per frame) but "
                     f"remove only {max(gain, 0):.1%} of the background's error: the background "
