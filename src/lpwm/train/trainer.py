@@ -521,7 +521,7 @@ class Trainer:
         self.monitor.record("train", self.step, values)
         self.monitor.scalars(self.step, values)
         self.monitor.show(values)
-        held = self._held_back and self._head_held()  # half-on by construction: nothing to say
+        held = self._head_held()  # the particles are half-on by construction: nothing to say
         for message in [] if held else self._health.check(self.step, values):
             self.monitor.say(message)
             self.monitor.record("note", self.step, {"message": message})
