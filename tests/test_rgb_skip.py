@@ -138,3 +138,37 @@ def test_rgb_skip_is_checked_and_off_in_the_reference_presets():
         dataclasses.replace(P, rgb_skip="yes").validate("model.particles")
     for name in ("tiny-reference", "tiny-v1", "small-reference"):
         assert get_preset(name).model.particles.rgb_skip == "none"
+
+
+def test_a_coarser_background_colour_path_pools_over_larger_cells():
+    # rgb_skip_bg_side=2 on the 8x8 map: each map cell gets the mean colour of its 16x16-pixel
+    # block, so a 4-px square of another colour moves its block's cells by a sixteenth only
+    m = _model(rgb_skip="identity", rgb_skip_bg_side=2)
+    enc = m.encoder.bg_encoder
+    with torch.no_grad():
+        enc.to_latent.weight.zero_(), enc.to_latent.bias.zero_()
+    x = torch.full((1, 3, 32, 32), 0.5)
+    x[..., 4:8, 4:8] = 1.0
+    z = enc(x, torch.ones(1, 1, 32, 32)).reshape(1, 3, 8, 8)
+    block = x[..., :16, :16].mean((-1, -2))  # [1, 3]
+    torch.testing.assert_close(z[..., :4, :4], (4 * (block - 0.5))[..., None, None].expand(1, 3, 4, 4))
+    torch.testing.assert_close(z[..., 4:, 4:], torch.zeros(1, 3, 4, 4))
+    # the map's own side (the default) sees the square in its cell
+    fine = _model(rgb_skip="identity").encoder.bg_encoder
+    with torch.no_grad():
+        fine.to_latent.weight.zero_(), fine.to_latent.bias.zero_()
+    assert fine(x, torch.ones(1, 1, 32, 32)).reshape(1, 3, 8, 8)[0, 0, 1, 1] == 4 * 0.5
+
+
+def test_rgb_skip_bg_side_and_bg_mask_threshold_are_checked():
+    import pytest
+
+    from lpwm.config import ConfigError
+    for bad in (dict(rgb_skip="identity", rgb_skip_bg_side=3), dict(rgb_skip_bg_side=2),
+                dict(rgb_skip="identity", rgb_skip_bg_side=-2), dict(bg_mask_threshold=1.0),
+                dict(bg_mask_threshold=-0.1)):
+        with pytest.raises(ConfigError, match="rgb_skip_bg_side|bg_mask_threshold"):
+            dataclasses.replace(P, **bad).validate("model.particles")
+    for name in ("tiny-reference", "tiny", "small-reference"):
+        p = get_preset(name).model.particles
+        assert (p.rgb_skip_bg_side, p.bg_mask_threshold) == (0, 0.2)

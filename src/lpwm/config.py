@@ -89,6 +89,13 @@ class ParticleConfig:
     # "zero" (every path starts at zero) or "identity" (a background map of 3 values per cell
     # starts as the cells' colours, encoded and decoded; the glimpse paths start at zero)
     rgb_skip: str = "none"
+    # cells of the background encoder's colour path (rgb_skip != "none", bg_latent="map"): the
+    # masked image's mean colour over side x side cells, repeated onto the map's cells; 0 = the
+    # map's own side. A coarser side keeps objects smaller than a cell out of that path
+    rgb_skip_bg_side: int = 0
+    # the background encoder sees the image with the S x S squares of the rendered particles
+    # whose z_t exceeds this masked out (the reference: 0.2; 0 masks every rendered particle)
+    bg_mask_threshold: float = 0.2
     scale_std: float = 0.3
     offset_std: float = 0.2
     obj_on_alpha: float = 0.01
@@ -118,6 +125,17 @@ class ParticleConfig:
                               f"{prefix}.n_particles={self.n_particles}")
         if self.render_nms < 0:
             raise ConfigError(f"{prefix}.render_nms={self.render_nms} must be >= 0 (pixels; 0 = off)")
+        if not 0.0 <= self.bg_mask_threshold < 1.0:
+            raise ConfigError(f"{prefix}.bg_mask_threshold={self.bg_mask_threshold} must be in [0, 1)")
+        if self.rgb_skip_bg_side:
+            side = self.bg_map_side
+            if (self.rgb_skip_bg_side < 0 or side % self.rgb_skip_bg_side
+                    or self.bg_latent != "map" or self.rgb_skip == "none"):
+                raise ConfigError(
+                    f"{prefix}.rgb_skip_bg_side={self.rgb_skip_bg_side} needs rgb_skip 'zero' or "
+                    f"'identity', bg_latent='map' and a side that divides the background map's "
+                    f"side {side} (0 = that side); got rgb_skip={self.rgb_skip!r}, "
+                    f"bg_latent={self.bg_latent!r}")
         if not 0.0 < self.anchor_s <= 1.0:
             raise ConfigError(f"{prefix}.anchor_s={self.anchor_s} must be in (0, 1]")
         _choice(self, prefix, "pad_mode", ["zeros", "replicate", "reflect", "circular"])

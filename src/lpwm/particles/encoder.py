@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from lpwm.config import ParticleConfig
@@ -169,6 +170,7 @@ class BackgroundEncoder(nn.Module):
         build_map_to_latent(self, cfg, cfg.bg_final_cnn_ch, cells, cfg.bg_feat_dim,
                             background=True)
         self.side = cfg.bg_map_side
+        self.skip_side = cfg.rgb_skip_bg_side or self.side
         ident = background_identity(cfg.normalize_rgb) if cfg.rgb_skip == "identity" else None
         self.rgb_skip = (PooledColour(cfg.channels + 1, self.side, cfg.bg_feat_dim,
                                       self.to_latent is not None, identity=ident)
@@ -178,7 +180,10 @@ class BackgroundEncoder(nn.Module):
         masked = x * mask
         mu = map_to_latent(self, run_cnn(self.bg_cnn_enc, masked)).float()
         if self.rgb_skip is not None:
-            mu = mu + self.rgb_skip.project(masked_cell_colour(masked, mask, self.side))
+            cells = masked_cell_colour(masked, mask, self.skip_side)
+            if self.skip_side != self.side:
+                cells = F.interpolate(cells, size=self.side, mode="nearest")
+            mu = mu + self.rgb_skip.project(cells)
         return mu
 
 
