@@ -64,3 +64,21 @@ def test_the_model_renders_particles_apart_with_the_option():
     assert not torch.equal(plain.render_idx, spread.render_idx)
     with pytest.raises(ConfigError, match="render_nms=-1"):
         dataclasses.replace(P, render_nms=-1.0).validate("model.particles")
+
+
+def test_render_by_transparency_renders_the_most_opaque_particles():
+    x = torch.rand(2, 3, 3, 32, 32, generator=torch.Generator().manual_seed(2))
+    torch.manual_seed(0)
+    cfg = ModelConfig(particles=dataclasses.replace(P, render_by="transparency"), world=W)
+    cfg.validate("model")
+    model = WorldModel(cfg).eval()
+    with torch.no_grad():
+        post = model.encode(x, deterministic=True)
+    z = post.state.transp[..., 0].flatten(0, 1)  # [B*T, M], the means with deterministic=True
+    idx = post.render_idx.flatten(0, 1)
+    chosen = torch.gather(z, 1, idx)
+    rest = z.masked_fill(torch.zeros_like(z, dtype=torch.bool).scatter(1, idx, True), -1.0)
+    assert (chosen.amin(1) >= rest.amax(1)).all()  # no unrendered particle is more opaque
+    with pytest.raises(ConfigError, match="render_by"):
+        dataclasses.replace(P, render_by="opacity").validate("model.particles")
+    assert ParticleConfig().render_by == "variance"

@@ -48,6 +48,10 @@ class ParticleConfig:
     # many pixels of a lower-V one while others are left (lpwm.particles.selection; an lpwm
     # option). 0 = the L smallest V (the reference)
     render_nms: float = 0.0
+    # which L particles an encoded frame renders: "variance", the L smallest V (the
+    # reference), or "transparency", the L most opaque by mean z_t (the rule the reference
+    # applies to generated frames; an lpwm option)
+    render_by: str = "variance"
     anchor_s: float = 0.25  # glimpse side as a fraction of the image
     feat_dim: int = 4  # d_obj [learned_feature_dim]
     bg_feat_dim: int = 4  # d_bg [learned_bg_feature_dim]
@@ -144,6 +148,7 @@ class ParticleConfig:
         _choice(self, prefix, "bg_latent", ["vector", "map"])
         _choice(self, prefix, "init", ["reference", "torch"])
         _choice(self, prefix, "rgb_skip", ["none", "zero", "identity"])
+        _choice(self, prefix, "render_by", ["variance", "transparency"])
         if self.num_res_blocks < 1:
             raise ConfigError(f"{prefix}.num_res_blocks={self.num_res_blocks} must be >= 1")
         _decoder_levels(prefix, "obj", self.obj_res_from_fc, self.glimpse_size,

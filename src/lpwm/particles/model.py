@@ -145,9 +145,12 @@ class ParticleEncoder(nn.Module):
         attr = self.particle_attribute_enc(x, kp)
         v_parts = torch.cat([var, attr["offset_logvar"]], -1).detach()
         v = v_parts.sum(-1)
-        top = render_selection(v, kp + attr["offset_mu"], n_render,
-                               2.0 * cfg.render_nms / cfg.image_size)  # ascending V
         a, b = beta_from_logit(attr["transp_logit"], self.log_min, self.log_max, cfg.transparency_param)
+        # "variance": ascending V (the reference); "transparency": descending mean z_t, the
+        # rule of generated frames (an lpwm option)
+        key = v if cfg.render_by == "variance" else -(a / (a + b))[..., 0].detach()
+        top = render_selection(key, kp + attr["offset_mu"], n_render,
+                               2.0 * cfg.render_nms / cfg.image_size)
         per = dict(anchor=kp, offset_mu=attr["offset_mu"], offset_logvar=attr["offset_logvar"],
                    scale_mu=attr["scale_raw_mu"] + self.scale_anchor, scale_logvar=attr["scale_logvar"],
                    transp_a=a, transp_b=b, V_parts=v_parts, V=v[..., None])
