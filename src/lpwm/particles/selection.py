@@ -10,6 +10,11 @@ sprites had a proposal within 3 px that was not rendered (so no particle could f
 Measured with a radius of 3 px (docs/training.md, "Time to quality"), it did not help: the
 sprites' particles all switched off after the static stage; more rendered particles
 (`n_render`) gave the slots to more objects instead.
+
+`model.particles.render_by="transparency"` (also off in the reference) passes the negated mean
+z_t as the score, so that an encoded frame renders its L most opaque particles as a generated
+one does; measured on top of the identity start with a coarse background colour path, physics2d
+found 90% of its objects against 86%, and every sprite particle switched off by step 160.
 """
 from __future__ import annotations
 
