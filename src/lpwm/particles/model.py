@@ -93,7 +93,7 @@ class ParticleEncoding:
     V_parts: torch.Tensor  # [N, K, 5]
     V: torch.Tensor  # [N, K]
     bg_enc_mask: torch.Tensor  # [N, 1, H, W]
-    render_idx: torch.Tensor  # [N, L] particles to render (ascending V)
+    render_idx: torch.Tensor  # [N, L] particles to render (ascending V, or descending z_t: render_by)
     enc_idx: Optional[torch.Tensor] = None  # single-image: the kept proposals [N, L]
     attr_glimpses: Optional[torch.Tensor] = None
     app_glimpses: Optional[torch.Tensor] = None
