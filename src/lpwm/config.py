@@ -53,6 +53,11 @@ class ParticleConfig:
     # applies to generated frames; an lpwm option)
     render_by: str = "variance"
     anchor_s: float = 0.25  # glimpse side as a fraction of the image
+    # the glimpse decoder renders glimpses of this many times S pixels a side (1, 2 or 4; one more
+    # upsampling level per doubling, widths from obj_ch_mult), placed on the same window, so that
+    # an object's edges land between pixels instead of on an S x S grid resampled at sub-pixel
+    # offsets (an lpwm option; 1 = the reference, where the decoded glimpse is S x S)
+    glimpse_decode_scale: int = 1
     feat_dim: int = 4  # d_obj [learned_feature_dim]
     bg_feat_dim: int = 4  # d_bg [learned_bg_feature_dim]
     obj_res_from_fc: int = 4
@@ -151,8 +156,19 @@ class ParticleConfig:
         _choice(self, prefix, "render_by", ["variance", "transparency"])
         if self.num_res_blocks < 1:
             raise ConfigError(f"{prefix}.num_res_blocks={self.num_res_blocks} must be >= 1")
-        _decoder_levels(prefix, "obj", self.obj_res_from_fc, self.glimpse_size,
-                        f"the glimpse side (anchor_s * image_size = {self.glimpse_size} px)")
+        if self.glimpse_decode_scale not in (1, 2, 4):
+            raise ConfigError(f"{prefix}.glimpse_decode_scale={self.glimpse_decode_scale} must be "
+                              "1, 2 or 4")
+        side = self.glimpse_decode_size
+        _decoder_levels(prefix, "obj", self.obj_res_from_fc, side,
+                        f"the glimpse side as decoded (anchor_s * image_size * "
+                        f"glimpse_decode_scale = {side} px)")
+        levels = side.bit_length() - self.obj_res_from_fc.bit_length() + 1
+        if len(self.obj_ch_mult) < levels:
+            raise ConfigError(
+                f"{prefix}.obj_ch_mult={list(self.obj_ch_mult)} has {len(self.obj_ch_mult)} "
+                f"levels; decoding {side}-px glimpses from obj_res_from_fc={self.obj_res_from_fc} "
+                f"needs at least {levels}")
         _decoder_levels(prefix, "bg", self.bg_res_from_fc, self.image_size,
                         f"image_size={self.image_size}")
         if self.bg_latent == "map":
@@ -181,6 +197,11 @@ class ParticleConfig:
     def glimpse_size(self) -> int:
         """S = round(anchor_s * (H - 1)) pixels, as the reference computes it."""
         return int(round(self.anchor_s * (self.image_size - 1)))
+
+    @property
+    def glimpse_decode_size(self) -> int:
+        """Side of a decoded glimpse: S * glimpse_decode_scale pixels."""
+        return self.glimpse_size * self.glimpse_decode_scale
 
     @property
     def glimpse_map_side(self) -> int:

@@ -55,11 +55,12 @@ class _LatentToMap(nn.Module):
 
 
 class GlimpseDecoder(_LatentToMap):
-    """z_f [N, d_obj] -> RGBA glimpse [N, 4, S, S]: α through a sigmoid, RGB through a sigmoid
-    (in [0, 1]) or, with ``normalize_rgb``, a tanh (in [-1, 1])."""
+    """z_f [N, d_obj] -> RGBA glimpse [N, 4, S', S'] (S' = S * `glimpse_decode_scale`, the
+    glimpse's window stays S px): α through a sigmoid, RGB through a sigmoid (in [0, 1]) or, with
+    ``normalize_rgb``, a tanh (in [-1, 1])."""
 
     def __init__(self, cfg: ParticleConfig):
-        s, r = cfg.glimpse_size, cfg.obj_res_from_fc
+        s, r = cfg.glimpse_decode_size, cfg.obj_res_from_fc
         n_up = int(math.log2(s) - math.log2(r))
         if 2 ** n_up * r != s:
             raise ValueError(f"glimpse size {s} px must be obj_res_from_fc={r} times a power of 2")
@@ -268,7 +269,7 @@ class ParticleDecoder(nn.Module):
 
     def forward(self, z: ParticleState) -> Rendering:
         n, l = z.pos.shape[:2]
-        s = self.cfg.glimpse_size
+        s = self.cfg.glimpse_decode_size
         gl = self.particle_dec(z.feat.reshape(n * l, -1)).reshape(n, l, -1, s, s)
         bg_img = self.bg_dec(z.bg)
         if self.render_mode == "canvas":
