@@ -431,3 +431,42 @@ def test_lr_decay_with_a_time_budget_follows_the_clock():
     assert lr_factor(tc, 20, 700.0) == 0.0
     tc.lr_decay = 0.0
     assert lr_factor(tc, 999, 599.0) == 1.0
+
+
+def test_static_background_renders_each_clip_on_its_mean_background(tmp_path):
+    """train.static_background: only static-stage steps set loss.bg_clip_mean, and with it every
+    frame of a clip is drawn on the decoded mean of the clip's background latents while the
+    particles are each frame's own."""
+    from dataclasses import replace
+
+    from lpwm.config import apply_overrides
+    from lpwm.models import build_model
+    from lpwm.presets import get_preset
+    from lpwm.train.recipe import loss_config_at
+
+    cfg = apply_overrides(get_preset("tiny"), ["train.steps=10", "train.static_background=true"])
+    assert [loss_config_at(cfg, 0, s).bg_clip_mean for s in (True, False)] == [True, False]
+    plain = apply_overrides(get_preset("tiny"), ["train.steps=10"])
+    assert not loss_config_at(plain, 0, True).bg_clip_mean
+    with pytest.raises(ConfigError, match="static_background .*model.kind='dvae'"):
+        apply_overrides(get_preset("dvae-tiny"), ["train.static_background=true"]).validate()
+
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    x = torch.rand(2, cfg.model.world.horizon + 1, 3, 32, 32, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        own = model(x, deterministic=True)
+        mean = model(x, deterministic=True, clip_background=True)
+        post = own.post.state
+        expect = model.decode_selected(replace(post, bg=post.bg.mean(1, keepdim=True).expand_as(post.bg)),
+                                       own.post.render_idx)
+    assert torch.allclose(mean.render.bg, expect.bg) and torch.allclose(mean.rec, expect.rec)
+    first = mean.render.bg[:, :1].expand_as(mean.render.bg)
+    assert torch.allclose(mean.render.bg, first, atol=1e-6)  # one background per clip
+    assert not torch.allclose(own.render.bg, first, atol=1e-3)  # which the frames' own are not
+    assert torch.equal(mean.render.glimpses, own.render.glimpses)
+    # a clip of one repeated frame: its mean background is the frame's own
+    still = x[:, :1].expand_as(x).contiguous()
+    with torch.no_grad():
+        a, b = model(still, deterministic=True), model(still, deterministic=True, clip_background=True)
+    assert torch.allclose(a.rec, b.rec, atol=1e-5)

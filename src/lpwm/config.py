@@ -326,6 +326,9 @@ class LossConfig:
     # also run on frames 1..T, on detached particles (their inputs and the posteriors they are
     # compared with), so they learn without moving the particle encoder (not in the reference)
     dyn_detached: bool = False
+    # True (set by the trainer during train.static_background): each clip's frames are rendered
+    # on the mean of their background latents (not in the reference)
+    bg_clip_mean: bool = False
     # "reference": (sum_m z_t)^2 ; "paper": sum_m z_t^2
     obj_reg: str = "reference"
     # the dynamics KL of each particle's position, scale, depth and features is weighted by its
@@ -411,6 +414,11 @@ class TrainConfig:
     # with the run. Against a background that explains the frames before the particles do
     # (model.particles.rgb_skip=identity) and switches them off. Without a static stage: nothing
     transparency_static: bool = False
+    # during the static stage, the frames of each clip are rendered on one background, the mean
+    # of their background latents (loss.bg_clip_mean): an object that moves cannot be drawn
+    # into the background, so the particles have to take it (for videos whose camera stands
+    # still; an lpwm option). Without a static stage: nothing
+    static_background: bool = False
     # optimizer steps at the start of a run over which the context KL's weight rises linearly
     # (in ten stages) from 0 to beta_dyn * ctx_kl_scale, against an early collapse of the latent
     # actions onto the latent policy's prior; 0 = off
@@ -457,6 +465,9 @@ class LpwmConfig:
         self.loss.validate("loss")
         self.data.validate("data")
         self.train.validate("train")
+        if self.model.kind == "dvae" and (self.train.static_background or self.loss.bg_clip_mean):
+            raise ConfigError("train.static_background (loss.bg_clip_mean) needs a particle "
+                              "model's background latent; model.kind='dvae' has none")
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -122,14 +122,21 @@ class WorldModel(nn.Module):
 
     def forward(self, x: torch.Tensor, actions: Optional[torch.Tensor] = None,
                 lang: Optional[torch.Tensor] = None, goal: Optional[torch.Tensor] = None,
-                deterministic: bool = False, detach_dynamics: bool = False) -> WorldOutput:
+                deterministic: bool = False, detach_dynamics: bool = False,
+                clip_background: bool = False) -> WorldOutput:
         """x [B, F, C, H, W] (views folded into B, view inner); actions [B, F, A];
         lang [B, K, E]; goal [B, C, H, W]. detach_dynamics: the context and dynamics modules
-        read detached particles (no gradient from them into the particle encoder)."""
+        read detached particles (no gradient from them into the particle encoder).
+        clip_background: every frame of a clip is rendered on the mean of the clip's background
+        latents [B, 1, d_bg] (`train.static_background`; the context and dynamics modules still
+        read each frame's own)."""
         post = self.encode(x, deterministic)
         state = post.state
         base = post.mean_state if self.cfg.world.prior_base == "mean" else state
-        rend = self.decode_selected(state, post.render_idx)
+        shown = state
+        if clip_background:
+            shown = replace(state, bg=state.bg.mean(1, keepdim=True).expand_as(state.bg))
+        rend = self.decode_selected(shown, post.render_idx)
         if not self.dynamic:
             ch = chamfer(post.anchor.flatten(0, 1), post.kp.flatten(0, 1)).reshape(x.shape[:2])
             return WorldOutput(post=post, rec=rend.rec, render=rend, chamfer_kp=ch)
@@ -162,7 +169,7 @@ class WorldModel(nn.Module):
         out = self(x, actions=actions if self.cfg.world.action_dim else None,
                    lang=lang if self.cfg.world.language_dim else None,
                    goal=goal if self.cfg.world.goal_condition else None, deterministic=deterministic,
-                   detach_dynamics=loss_cfg.dyn_detached)
+                   detach_dynamics=loss_cfg.dyn_detached, clip_background=loss_cfg.bg_clip_mean)
         loss, logs = elbo(out, x, self.cfg.particles, loss_cfg, warmup=warmup, valid=valid,
                           perceptual=self.perceptual(loss_cfg))
         with torch.no_grad():

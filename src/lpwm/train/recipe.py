@@ -70,7 +70,8 @@ def loss_config_at(cfg: LpwmConfig, step: int, static: bool | None = None) -> Lo
     """The loss config of optimizer step `step` (0-based). In the static stage (`static`, or
     when it is None, the first `train.static_steps`) every frame of a clip gets the static ELBO
     (n_static_frames = T + 1: a single-frame DLP stage, no dynamics or context loss unless
-    `train.static_dynamics`, which trains them on detached posteriors); during
+    `train.static_dynamics`, which trains them on detached posteriors; each clip on one
+    background with `train.static_background`); during
     `train.context_kl_warmup` the context KL's scale rises in ten equal stages (few distinct
     values, for compile)."""
     tc, loss = cfg.train, cfg.loss
@@ -78,7 +79,7 @@ def loss_config_at(cfg: LpwmConfig, step: int, static: bool | None = None) -> Lo
         static = step < tc.static_steps
     if static:
         loss = replace(loss, n_static_frames=cfg.model.world.horizon + 1,
-                       dyn_detached=tc.static_dynamics)
+                       dyn_detached=tc.static_dynamics, bg_clip_mean=tc.static_background)
     warm = tc.context_kl_warmup
     if step < warm:
         stage = math.floor(10 * step / warm) / 10
