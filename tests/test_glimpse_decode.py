@@ -17,8 +17,9 @@ P = ParticleConfig(image_size=32, patch_size=8, n_particles=16, n_render=4, anch
 W = WorldConfig(horizon=2, dim=32, ctx_layers=1, ctx_heads=2, dyn_layers=1, dyn_heads=2)
 
 
-def test_glimpses_are_decoded_at_the_scaled_side_and_the_loss_reaches_the_decoder():
-    cfg = dataclasses.replace(P, glimpse_decode_scale=2)
+@pytest.mark.parametrize("upsample", ["conv", "shuffle"])
+def test_glimpses_are_decoded_at_the_scaled_side_and_the_loss_reaches_the_decoder(upsample):
+    cfg = dataclasses.replace(P, glimpse_decode_scale=2, glimpse_upsample=upsample)
     cfg.validate("model.particles")
     assert cfg.glimpse_size == 8 and cfg.glimpse_decode_size == 16
     torch.manual_seed(0)
@@ -27,19 +28,32 @@ def test_glimpses_are_decoded_at_the_scaled_side_and_the_loss_reaches_the_decode
     out = m(x)
     assert out.render.glimpses.shape[-3:] == (4, 16, 16)
     assert out.rec.shape == x.shape
+    # the four sub-pixels of a pixel are free to differ: the glimpse has 16 x 16 values
+    gl = out.render.glimpses
+    assert not torch.allclose(gl[..., ::2, ::2], gl[..., 1::2, ::2])
     loss, _ = elbo(out, x, cfg, LossConfig(use_done_mask=False))
     loss.backward()
-    # the extra upsampling level (obj_ch_mult's second width) is trained
-    grads = [p.grad for n, p in m.named_parameters() if n.startswith("decoder.particle_dec.cnn.up.1")]
+    ref = WorldModel(ModelConfig(particles=P, world=W))
+    names = dict(m.named_parameters())
+    if upsample == "conv":
+        # the extra upsampling level (obj_ch_mult's second width) is trained; the reference's
+        # decoder (scale 1) has no such level at this size
+        grads = [p.grad for n, p in names.items() if n.startswith("decoder.particle_dec.cnn.up.1")]
+        assert not any(n.startswith("decoder.particle_dec.cnn.up.1") for n, _ in ref.named_parameters())
+    else:
+        # the reference's CNN, with k * k = 4 times the output channels of its last convolution
+        shapes = {n: p.shape for n, p in ref.named_parameters()}
+        grown = {n for n, p in names.items() if p.shape != shapes.get(n)}
+        assert set(names) == set(shapes) and grown and all(
+            names[n].shape[0] == 4 * shapes[n][0] for n in grown)
+        grads = [names[n].grad for n in grown]
     assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
     assert any(float(g.abs().sum()) > 0 for g in grads)
-    # the reference's decoder (scale 1) has no such level at this size
-    ref = WorldModel(ModelConfig(particles=P, world=W))
-    assert not any(n.startswith("decoder.particle_dec.cnn.up.1") for n, _ in ref.named_parameters())
 
 
 @pytest.mark.parametrize("fields, needs", [
     (dict(glimpse_decode_scale=3), r"glimpse_decode_scale=3 must be 1, 2 or 4"),
+    (dict(glimpse_upsample="pixel"), r"glimpse_upsample"),
     (dict(glimpse_decode_scale=4), r"obj_ch_mult=\[1, 2\] has 2 levels; decoding 32-px glimpses "
                                    r"from obj_res_from_fc=8 needs at least 3"),
 ])

@@ -58,6 +58,10 @@ class ParticleConfig:
     # an object's edges land between pixels instead of on an S x S grid resampled at sub-pixel
     # offsets (an lpwm option; 1 = the reference, where the decoded glimpse is S x S)
     glimpse_decode_scale: int = 1
+    # how the glimpse decoder reaches that side: "conv", more upsampling levels; "shuffle", the
+    # S-px CNN's last convolution gives k x k sub-pixels per pixel (pixel shuffle: no
+    # convolution runs above S px)
+    glimpse_upsample: str = "conv"
     feat_dim: int = 4  # d_obj [learned_feature_dim]
     bg_feat_dim: int = 4  # d_bg [learned_bg_feature_dim]
     obj_res_from_fc: int = 4
@@ -159,10 +163,12 @@ class ParticleConfig:
         if self.glimpse_decode_scale not in (1, 2, 4):
             raise ConfigError(f"{prefix}.glimpse_decode_scale={self.glimpse_decode_scale} must be "
                               "1, 2 or 4")
-        side = self.glimpse_decode_size
+        _choice(self, prefix, "glimpse_upsample", ["conv", "shuffle"])
+        side, how = self.glimpse_decode_size, "anchor_s * image_size * glimpse_decode_scale"
+        if self.glimpse_upsample == "shuffle":  # the CNN decodes S px, the shuffle the rest
+            side, how = self.glimpse_size, "anchor_s * image_size"
         _decoder_levels(prefix, "obj", self.obj_res_from_fc, side,
-                        f"the glimpse side as decoded (anchor_s * image_size * "
-                        f"glimpse_decode_scale = {side} px)")
+                        f"the glimpse side the CNN decodes ({how} = {side} px)")
         levels = side.bit_length() - self.obj_res_from_fc.bit_length() + 1
         if len(self.obj_ch_mult) < levels:
             raise ConfigError(

@@ -57,16 +57,24 @@ class _LatentToMap(nn.Module):
 class GlimpseDecoder(_LatentToMap):
     """z_f [N, d_obj] -> RGBA glimpse [N, 4, S', S'] (S' = S * `glimpse_decode_scale`, the
     glimpse's window stays S px): α through a sigmoid, RGB through a sigmoid (in [0, 1]) or, with
-    ``normalize_rgb``, a tanh (in [-1, 1])."""
+    ``normalize_rgb``, a tanh (in [-1, 1]).
+
+    With a scale k > 1 and `glimpse_upsample="conv"` the CNN has log2(k) more upsampling levels;
+    with "shuffle" it stays the S-px CNN, whose last convolution gives k x k values per pixel
+    and channel, rearranged into k x k sub-pixels (`F.pixel_shuffle`)."""
 
     def __init__(self, cfg: ParticleConfig):
         s, r = cfg.glimpse_decode_size, cfg.obj_res_from_fc
-        n_up = int(math.log2(s) - math.log2(r))
-        if 2 ** n_up * r != s:
-            raise ValueError(f"glimpse size {s} px must be obj_res_from_fc={r} times a power of 2")
+        self.shuffle = cfg.glimpse_decode_scale if cfg.glimpse_upsample == "shuffle" else 1
+        cnn_side = s // self.shuffle
+        n_up = int(math.log2(cnn_side) - math.log2(r))
+        if 2 ** n_up * r != cnn_side:
+            raise ValueError(f"glimpse size {cnn_side} px must be obj_res_from_fc={r} times a "
+                             "power of 2")
         super().__init__(cfg, cfg.feat_dim, cfg.obj_final_cnn_ch, r)
+        out_ch = (cfg.channels + 1) * self.shuffle ** 2
         self.cnn = CNNDecoder(self.channels, cfg.obj_base_ch, cfg.obj_ch_mult[:n_up + 1],
-                              out_ch=cfg.channels + 1, pad_mode="replicate", **cfg.cnn_blocks())
+                              out_ch=out_ch, pad_mode="replicate", **cfg.cnn_blocks())
         self.normalize_rgb = cfg.normalize_rgb
         self.rgb_skip = ColourOut(self.channels, cfg.channels + 1) if cfg.rgb_skip != "none" else None
         self.size = (s, s)
@@ -74,6 +82,8 @@ class GlimpseDecoder(_LatentToMap):
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         h = super().forward(z)
         out = _decoder_cnn(self.cnn, h)
+        if self.shuffle > 1:
+            out = F.pixel_shuffle(out, self.shuffle)
         if self.rgb_skip is not None:
             out = out + self.rgb_skip(h, self.size)
         alpha = torch.sigmoid(out[:, :1])
