@@ -109,6 +109,10 @@ class ParticleConfig:
     # the background encoder sees the image with the S x S squares of the rendered particles
     # whose z_t exceeds this masked out (the reference: 0.2; 0 masks every rendered particle)
     bg_mask_threshold: float = 0.2
+    # side in pixels of those squares, centred on each particle; 0 = S (the reference). A side
+    # smaller than S hides an object's core from the background without blinding it under
+    # every rendered particle's whole window (an lpwm option)
+    bg_mask_side: int = 0
     scale_std: float = 0.3
     offset_std: float = 0.2
     obj_on_alpha: float = 0.01
@@ -140,6 +144,9 @@ class ParticleConfig:
             raise ConfigError(f"{prefix}.render_nms={self.render_nms} must be >= 0 (pixels; 0 = off)")
         if not 0.0 <= self.bg_mask_threshold < 1.0:
             raise ConfigError(f"{prefix}.bg_mask_threshold={self.bg_mask_threshold} must be in [0, 1)")
+        if not 0 <= self.bg_mask_side <= self.image_size:
+            raise ConfigError(f"{prefix}.bg_mask_side={self.bg_mask_side} must be in [0, "
+                              f"image_size={self.image_size}] pixels (0 = the glimpse side)")
         if self.rgb_skip_bg_side:
             side = self.bg_map_side
             if (self.rgb_skip_bg_side < 0 or side % self.rgb_skip_bg_side

@@ -190,7 +190,8 @@ class BackgroundEncoder(nn.Module):
 @torch.no_grad()
 def background_mask(pos: torch.Tensor, transp: torch.Tensor, image_size: int, glimpse: int,
                     threshold: float = 0.2) -> torch.Tensor:
-    """1 minus the union of S x S squares at the particles with z_t > threshold (Sec. 1.5).
+    """1 minus the union of S x S squares at the particles with z_t > threshold (Sec. 1.5);
+    S = `glimpse` (the glimpse side, or `ParticleConfig.bg_mask_side`).
 
     pos [N, K, 2], transp [N, K, 1] -> [N, 1, H, W] with values in {0, 1}. Equal to placing a
     glimpse of ones with a nearest-neighbour inverse transform at a fixed scale S/H, done here

@@ -175,7 +175,7 @@ class ParticleEncoder(nn.Module):
         else:
             feat_hat = feat_l
         mask = background_mask(pos_l, gather_particles(z_transp, top), cfg.image_size,
-                               cfg.glimpse_size, cfg.bg_mask_threshold)
+                               cfg.bg_mask_side or cfg.glimpse_size, cfg.bg_mask_threshold)
         bg_enc_mu = self.bg_encoder(x, mask)
         score = per["V"] / 15.0 - 1.0
         att = self.particle_inter_enc(x, z_pos, z_scale, feat_hat, z_transp, score,
