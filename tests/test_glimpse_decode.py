@@ -55,7 +55,8 @@ def test_glimpses_are_decoded_at_the_scaled_side_and_the_loss_reaches_the_decode
     (dict(glimpse_decode_scale=3), r"glimpse_decode_scale=3 must be 1, 2 or 4"),
     (dict(glimpse_upsample="pixel"), r"glimpse_upsample"),
     (dict(glimpse_decode_scale=4), r"obj_ch_mult=\[1, 2\] has 2 levels; decoding 32-px glimpses "
-                                   r"from obj_res_from_fc=8 needs at least 3"),
+                                   r"\(glimpse_decode_scale=4\) from obj_res_from_fc=8 needs at "
+                                   r"least 3"),
 ])
 def test_bad_decode_scales_are_named(fields, needs):
     with pytest.raises(ConfigError, match=needs):
@@ -79,3 +80,22 @@ def test_a_finer_glimpse_covers_the_same_window_with_sharper_edges():
     assert ((masks[16] > 1e-6) <= (masks[8] > 1e-6)).all()
     soft = {s: int(((m > 1e-6) & (m < 1 - 1e-4)).sum()) for s, m in masks.items()}
     assert soft[16] <= soft[8]
+
+
+def test_an_obj_ch_mult_with_fewer_levels_decodes_a_coarser_glimpse_as_the_reference():
+    """The reference's glimpse decoder takes obj_ch_mult[:n_up + 1]: with fewer levels than
+    S / obj_res_from_fc needs, it decodes a coarser glimpse and places it on the S-px window."""
+    cfg = dataclasses.replace(P, anchor_s=0.5, obj_res_from_fc=4)  # S = 16, one level short
+    cfg.validate("model.particles")
+    assert cfg.glimpse_size == 16 and cfg.glimpse_cnn_side == 8 and cfg.glimpse_decode_size == 8
+    shuffled = dataclasses.replace(cfg, glimpse_decode_scale=2, glimpse_upsample="shuffle")
+    assert shuffled.glimpse_decode_size == 16
+    torch.manual_seed(0)
+    m = WorldModel(ModelConfig(particles=cfg, world=W)).eval()
+    x = torch.rand(1, 3, 3, 32, 32, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        out = m(x, deterministic=True)
+    assert out.render.glimpses.shape[-3:] == (4, 8, 8)
+    # the coarse glimpse covers the particles' 16-px windows: the masks reach beyond 8 px
+    wide = (out.render.alpha_masks[0, 0, :, 0] > 1e-3).any(-2).sum(-1)
+    assert int(wide.max()) > 8 and torch.isfinite(out.rec).all()

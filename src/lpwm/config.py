@@ -171,17 +171,17 @@ class ParticleConfig:
             raise ConfigError(f"{prefix}.glimpse_decode_scale={self.glimpse_decode_scale} must be "
                               "1, 2 or 4")
         _choice(self, prefix, "glimpse_upsample", ["conv", "shuffle"])
-        side, how = self.glimpse_decode_size, "anchor_s * image_size * glimpse_decode_scale"
-        if self.glimpse_upsample == "shuffle":  # the CNN decodes S px, the shuffle the rest
-            side, how = self.glimpse_size, "anchor_s * image_size"
-        _decoder_levels(prefix, "obj", self.obj_res_from_fc, side,
-                        f"the glimpse side the CNN decodes ({how} = {side} px)")
-        levels = side.bit_length() - self.obj_res_from_fc.bit_length() + 1
-        if len(self.obj_ch_mult) < levels:
-            raise ConfigError(
-                f"{prefix}.obj_ch_mult={list(self.obj_ch_mult)} has {len(self.obj_ch_mult)} "
-                f"levels; decoding {side}-px glimpses from obj_res_from_fc={self.obj_res_from_fc} "
-                f"needs at least {levels}")
+        _decoder_levels(prefix, "obj", self.obj_res_from_fc, self.glimpse_size,
+                        f"the glimpse side (anchor_s * image_size = {self.glimpse_size} px)")
+        if self.glimpse_decode_scale > 1 and self.glimpse_upsample == "conv":
+            side = self.glimpse_size * self.glimpse_decode_scale
+            levels = side.bit_length() - self.obj_res_from_fc.bit_length() + 1
+            if len(self.obj_ch_mult) < levels:
+                raise ConfigError(
+                    f"{prefix}.obj_ch_mult={list(self.obj_ch_mult)} has {len(self.obj_ch_mult)} "
+                    f"levels; decoding {side}-px glimpses (glimpse_decode_scale="
+                    f"{self.glimpse_decode_scale}) from obj_res_from_fc={self.obj_res_from_fc} "
+                    f"needs at least {levels}")
         _decoder_levels(prefix, "bg", self.bg_res_from_fc, self.image_size,
                         f"image_size={self.image_size}")
         if self.bg_latent == "map":
@@ -212,9 +212,23 @@ class ParticleConfig:
         return int(round(self.anchor_s * (self.image_size - 1)))
 
     @property
+    def glimpse_cnn_side(self) -> int:
+        """Side of the glimpse decoder CNN's output: obj_res_from_fc doubled once per level it
+        has. The levels are obj_ch_mult's first log2(S' / obj_res_from_fc) + 1 (S' = S, or
+        S * glimpse_decode_scale with glimpse_upsample="conv"); as in the reference, an
+        obj_ch_mult with fewer levels gives a coarser glimpse, placed on the same S-px window."""
+        target = self.glimpse_size
+        if self.glimpse_upsample == "conv":
+            target *= self.glimpse_decode_scale
+        n_up = max(0, target.bit_length() - self.obj_res_from_fc.bit_length())
+        return self.obj_res_from_fc * 2 ** min(n_up, len(self.obj_ch_mult) - 1)
+
+    @property
     def glimpse_decode_size(self) -> int:
-        """Side of a decoded glimpse: S * glimpse_decode_scale pixels."""
-        return self.glimpse_size * self.glimpse_decode_scale
+        """Side of a decoded glimpse: `glimpse_cnn_side`, times glimpse_decode_scale with
+        glimpse_upsample="shuffle"."""
+        shuffle = self.glimpse_decode_scale if self.glimpse_upsample == "shuffle" else 1
+        return self.glimpse_cnn_side * shuffle
 
     @property
     def glimpse_map_side(self) -> int:

@@ -64,13 +64,13 @@ class GlimpseDecoder(_LatentToMap):
     and channel, rearranged into k x k sub-pixels (`F.pixel_shuffle`)."""
 
     def __init__(self, cfg: ParticleConfig):
-        s, r = cfg.glimpse_decode_size, cfg.obj_res_from_fc
+        r, cnn_side = cfg.obj_res_from_fc, cfg.glimpse_cnn_side
         self.shuffle = cfg.glimpse_decode_scale if cfg.glimpse_upsample == "shuffle" else 1
-        cnn_side = s // self.shuffle
         n_up = int(math.log2(cnn_side) - math.log2(r))
         if 2 ** n_up * r != cnn_side:
             raise ValueError(f"glimpse size {cnn_side} px must be obj_res_from_fc={r} times a "
                              "power of 2")
+        s = cfg.glimpse_decode_size
         super().__init__(cfg, cfg.feat_dim, cfg.obj_final_cnn_ch, r)
         out_ch = (cfg.channels + 1) * self.shuffle ** 2
         self.cnn = CNNDecoder(self.channels, cfg.obj_base_ch, cfg.obj_ch_mult[:n_up + 1],
