@@ -55,8 +55,9 @@ class _LatentToMap(nn.Module):
 
 
 class GlimpseDecoder(_LatentToMap):
-    """z_f [N, d_obj] -> RGBA glimpse [N, 4, S', S'] (S' = S * `glimpse_decode_scale`, the
-    glimpse's window stays S px): α through a sigmoid, RGB through a sigmoid (in [0, 1]) or, with
+    """z_f [N, d_obj] -> RGBA glimpse [N, 4, S', S'] (S' = `ParticleConfig.glimpse_decode_size`:
+    S * `glimpse_decode_scale`, or less where obj_ch_mult has fewer levels; the glimpse's window
+    stays S px): α through a sigmoid, RGB through a sigmoid (in [0, 1]) or, with
     ``normalize_rgb``, a tanh (in [-1, 1]).
 
     With a scale k > 1 and `glimpse_upsample="conv"` the CNN has log2(k) more upsampling levels;
