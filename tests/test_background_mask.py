@@ -2,6 +2,7 @@
 background encoder sees the image without the squares of the rendered particles that are on."""
 import torch
 
+from lpwm.config import ParticleConfig
 from lpwm.particles.encoder import background_mask
 
 
@@ -19,24 +20,32 @@ def test_only_particles_above_the_threshold_mask_their_square():
     assert none.sum() == 32 * 32
 
 
-def test_the_encoder_passes_the_configured_threshold():
+def _encoder_masks(field: str, values, **fields):
+    """The background encoder's masks of a small model built with each value of one field."""
     import dataclasses
 
-    from lpwm.config import ModelConfig, ParticleConfig, WorldConfig
+    from lpwm.config import ModelConfig, WorldConfig
     from lpwm.world_model import WorldModel
-    p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=8, anchor_s=0.25,
-                       obj_ch_mult=(1, 2), obj_ch_mult_prior=(1,), bg_ch_mult=(1, 2, 2),
-                       obj_base_ch=8, obj_final_cnn_ch=8, bg_base_ch=8, bg_final_cnn_ch=8,
-                       obj_res_from_fc=8, mlp_hidden_dim=32, init="torch")
     w = WorldConfig(horizon=2, dim=32, ctx_layers=1, ctx_heads=2, dyn_layers=1, dyn_heads=2)
     x = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(0))
-    masks = {}
-    for t in (0.0, 0.2, 0.99):
+    out = {}
+    for v in values:
         torch.manual_seed(0)
-        enc = WorldModel(ModelConfig(particles=dataclasses.replace(p, bg_mask_threshold=t),
-                                     world=w)).eval().encoder
+        cfg = dataclasses.replace(_P, **fields, **{field: v})
+        enc = WorldModel(ModelConfig(particles=cfg, world=w)).eval().encoder
         with torch.no_grad():
-            masks[t] = enc(x, deterministic=True).bg_enc_mask
+            out[v] = enc(x, deterministic=True)
+    return out
+
+
+_P = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=8, anchor_s=0.25,
+                    obj_ch_mult=(1, 2), obj_ch_mult_prior=(1,), bg_ch_mult=(1, 2, 2),
+                    obj_base_ch=8, obj_final_cnn_ch=8, bg_base_ch=8, bg_final_cnn_ch=8,
+                    obj_res_from_fc=8, mlp_hidden_dim=32, init="torch")
+
+
+def test_the_encoder_passes_the_configured_threshold():
+    masks = {t: e.bg_enc_mask for t, e in _encoder_masks("bg_mask_threshold", (0.0, 0.2, 0.99)).items()}
     # at 0 every rendered particle's square is masked, at 0.99 none (z_t < 1 always)
     assert masks[0.99].min() == 1
     assert masks[0.0].sum() <= masks[0.2].sum() <= masks[0.99].sum()
@@ -57,26 +66,12 @@ def test_the_encoder_passes_the_configured_mask_side():
 
     import pytest
 
-    from lpwm.config import ConfigError, ModelConfig, ParticleConfig, WorldConfig
-    from lpwm.world_model import WorldModel
-    p = ParticleConfig(image_size=32, patch_size=4, n_particles=64, n_render=8, anchor_s=0.25,
-                       obj_ch_mult=(1, 2), obj_ch_mult_prior=(1,), bg_ch_mult=(1, 2, 2),
-                       obj_base_ch=8, obj_final_cnn_ch=8, bg_base_ch=8, bg_final_cnn_ch=8,
-                       obj_res_from_fc=8, mlp_hidden_dim=32, init="torch", bg_mask_threshold=0.0)
-    w = WorldConfig(horizon=2, dim=32, ctx_layers=1, ctx_heads=2, dyn_layers=1, dyn_heads=2)
-    x = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(0))
-    out = {}
-    for side in (0, 8, 4):
-        torch.manual_seed(0)
-        enc = WorldModel(ModelConfig(particles=dataclasses.replace(p, bg_mask_side=side),
-                                     world=w)).eval().encoder
-        with torch.no_grad():
-            e = enc(x, deterministic=True)
-        out[side] = e
+    from lpwm.config import ConfigError
+    out = _encoder_masks("bg_mask_side", (0, 8, 4), bg_mask_threshold=0.0)
     assert torch.equal(out[0].bg_enc_mask, out[8].bg_enc_mask)  # 0 = the glimpse side, 8 px
     pos = out[4].z_pos.gather(1, out[4].render_idx[..., None].expand(-1, -1, 2))
     expect = background_mask(pos, torch.ones_like(pos[..., :1]), 32, 4, threshold=0.0)
     assert torch.equal(out[4].bg_enc_mask, expect)
     assert out[4].bg_enc_mask.sum() > out[8].bg_enc_mask.sum()
     with pytest.raises(ConfigError, match="bg_mask_side=40 must be in"):
-        dataclasses.replace(p, bg_mask_side=40).validate("model.particles")
+        dataclasses.replace(_P, bg_mask_threshold=0.0, bg_mask_side=40).validate("model.particles")

@@ -175,8 +175,8 @@ class ParticleConfig:
                         f"the glimpse side (anchor_s * image_size = {self.glimpse_size} px)")
         if self.glimpse_decode_scale > 1 and self.glimpse_upsample == "conv":
             side = self.glimpse_size * self.glimpse_decode_scale
-            levels = side.bit_length() - self.obj_res_from_fc.bit_length() + 1
-            if len(self.obj_ch_mult) < levels:
+            if self.glimpse_cnn_side < side:  # obj_ch_mult is too short to reach it
+                levels = (side // self.obj_res_from_fc).bit_length()
                 raise ConfigError(
                     f"{prefix}.obj_ch_mult={list(self.obj_ch_mult)} has {len(self.obj_ch_mult)} "
                     f"levels; decoding {side}-px glimpses (glimpse_decode_scale="

@@ -65,12 +65,11 @@ class GlimpseDecoder(_LatentToMap):
     and channel, rearranged into k x k sub-pixels (`F.pixel_shuffle`)."""
 
     def __init__(self, cfg: ParticleConfig):
-        r, cnn_side = cfg.obj_res_from_fc, cfg.glimpse_cnn_side
+        s, r = cfg.glimpse_size, cfg.obj_res_from_fc
+        if 2 ** int(math.log2(s) - math.log2(r)) * r != s:
+            raise ValueError(f"glimpse size {s} px must be obj_res_from_fc={r} times a power of 2")
         self.shuffle = cfg.glimpse_decode_scale if cfg.glimpse_upsample == "shuffle" else 1
-        n_up = int(math.log2(cnn_side) - math.log2(r))
-        if 2 ** n_up * r != cnn_side:
-            raise ValueError(f"glimpse size {cnn_side} px must be obj_res_from_fc={r} times a "
-                             "power of 2")
+        n_up = int(math.log2(cfg.glimpse_cnn_side // r))  # r * 2^n_up by construction
         s = cfg.glimpse_decode_size
         super().__init__(cfg, cfg.feat_dim, cfg.obj_final_cnn_ch, r)
         out_ch = (cfg.channels + 1) * self.shuffle ** 2
