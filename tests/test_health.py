@@ -51,3 +51,19 @@ def test_compute_loss_logs_the_health_signals():
     _, logs = model.compute_loss(Batch(frames=frames), cfg.loss)
     assert {"rendered_on", "fg_area", "fg_gain"} <= set(logs)
     assert 0 <= logs["rendered_on"] <= cfg.model.particles.n_render
+
+
+def test_health_watch_warns_when_the_latent_actions_collapse():
+    w = HealthWatch(grace=100, n_render=6)
+    ok = {"rendered_on": 3.0, "fg_gain": 0.3}
+    assert w.check(50, {**ok, "loss_kl_context": 0.001}) == []  # grace period
+    assert w.check(100, {**ok, "loss_kl_context": 4.0}) == []
+    assert w.check(110, {**ok, "loss_kl_context": 0.0}) == []  # no latent actions trained
+    collapsed = w.check(120, {**ok, "loss_kl_context": 0.01})
+    assert len(collapsed) == 1 and "collapsed" in collapsed[0] and "ctx_kl_scale" in collapsed[0]
+    assert w.check(130, {**ok, "loss_kl_context": 0.2}) == []  # not yet back above 10x
+    back = w.check(140, {**ok, "loss_kl_context": 0.8})
+    assert len(back) == 1 and "again" in back[0]
+    # both watches speak in one check
+    both = w.check(150, {"rendered_on": 0.1, "fg_gain": 0.0, "loss_kl_context": 0.01})
+    assert len(both) == 2 and "switched off" in both[0] and "collapsed" in both[1]

@@ -26,16 +26,56 @@ class HealthWatch:
     `fg_gain` (share of the background-only error the particles remove) at each log step, from
     step `grace` on. A warning is given when the state changes to "off" (rendered_on < 0.5) or
     "swallowed" (particles on, fg_gain < 0.02), and a note when it recovers.
+
+    Dynamic models also log `loss_kl_context`, the KL of the latent actions (inverse dynamics
+    against the latent policy, nats per clip). Below `ctx_collapsed` nats the latent actions
+    carry nothing about what happened (posterior collapse): predictions conditioned on them are
+    the policy's average, whatever the clip did. That is warned once, after the same grace, with
+    a note when they carry information again (above ten times the threshold). A window whose
+    context KL is exactly 0 trained no latent actions (a static model, or a static stage without
+    `train.static_dynamics`) and is not judged.
     """
 
-    def __init__(self, grace: int = 200, n_render: int | None = None):
+    def __init__(self, grace: int = 200, n_render: int | None = None,
+                 ctx_collapsed: float = 0.05):
         self.grace = grace
         self.n_render = n_render
+        self.ctx_collapsed = ctx_collapsed
         self.state: str | None = None
+        self.ctx_state: str | None = None
 
     def check(self, step: int, values: dict[str, float]) -> list[str]:
+        if step < self.grace:
+            return []
+        return self._particles(step, values) + self._context(step, values)
+
+    def _context(self, step: int, values: dict[str, float]) -> list[str]:
+        kl = values.get("loss_kl_context")
+        if kl is None or not math.isfinite(kl) or kl == 0.0:  # 0.0: no latent actions trained
+            return []
+        if kl < self.ctx_collapsed:
+            state = "collapsed"
+        elif kl > 10 * self.ctx_collapsed or self.ctx_state is None:
+            state = "ok"
+        else:
+            state = self.ctx_state  # between the two thresholds: no change either way
+        previous, self.ctx_state = self.ctx_state, state
+        if state == previous:
+            return []
+        if state == "collapsed":
+            return [f"warning (step {step}): the latent actions have collapsed onto the latent "
+                    f"policy (context KL {kl:.2g} nats per clip): they carry nothing about what "
+                    "happened, so predictions conditioned on them show the average future. "
+                    "Start again with a lower loss.ctx_kl_scale (e.g. 0.1) or with "
+                    "train.context_kl_warmup set to the static stage's steps."]
+        if previous is not None:
+            return [f"step {step}: the latent actions carry information again (context KL "
+                    f"{kl:.2g} nats per clip)"]
+        return []
+
+    def _particles(self, step: int, values: dict[str, float]) -> list[str]:
         on, gain = values.get("rendered_on"), values.get("fg_gain")
-        if step < self.grace or on is None or gain is None:
+        if on is None or gain is None:
             return []
         state = "off" if on < 0.5 else "swallowed" if gain < 0.02 else "ok"
         previous, self.state = self.state, state
