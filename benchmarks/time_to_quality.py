@@ -155,6 +155,24 @@ def measure(model, data: Path, cfg, eval_episodes: int) -> dict:
     return row
 
 
+def last_train_value(run: Path, key: str):
+    """`key` of the last "train" record in RUN/metrics.jsonl (None when absent): the context KL
+    at the end of training says whether the latent actions still carry information
+    (docs/training.md, "Latent actions that collapse")."""
+    value = None
+    path = Path(run) / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by a crash
+            continue
+        if rec.get("kind") == "train" and key in rec:
+            value = rec[key]
+    return value
+
+
 def train_world(world: str, args, work: Path) -> list[dict]:
     import torch
 
@@ -188,6 +206,7 @@ def train_world(world: str, args, work: Path) -> list[dict]:
                "step": tr.step, "train_min": round(state.get("elapsed_s", 0.0) / 60, 2),
                "cpu_min": round(cpu / 60, 2), "threads": torch.get_num_threads()}
         row.update(measure(tr.model, data, tr.cfg, args.eval_episodes))
+        row["ctx_kl"] = last_train_value(run, "loss_kl_context")
         rows.append(row)
         print(format_row(row), flush=True)
     return rows
@@ -200,7 +219,7 @@ def _f(v, digits=2, pct=False) -> str:
 
 
 HEADER = ("| world | size | step | train min | CPU min | val ELBO | PSNR (copy) | SSIM (copy) | "
-          "PSNR 1st | rec PSNR / SSIM | found | kept | active / objects | fg IoU | met |")
+          "PSNR 1st | rec PSNR / SSIM | found | kept | active / objects | fg IoU | ctx KL | met |")
 
 
 def met(row: dict) -> bool:
@@ -215,7 +234,7 @@ def format_row(r: dict) -> str:
             f"{_f(r['ssim'], 3)} ({_f(r['copy_ssim'], 3)}) | {_f(r.get('psnr_first'))} | "
             f"{_f(r.get('rec_psnr'))} / {_f(r.get('rec_ssim'), 3)} | {_f(r['found'], pct=True)} | "
             f"{_f(r.get('kept'), pct=True)} | {_f(r['active'], 1)} / {_f(r['objects'], 1)} | "
-            f"{_f(r['fg_iou'])} | {'yes' if met(r) else 'no'} |")
+            f"{_f(r['fg_iou'])} | {_f(r.get('ctx_kl'), 3)} | {'yes' if met(r) else 'no'} |")
 
 
 def main(argv=None) -> int:

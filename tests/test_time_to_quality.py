@@ -41,8 +41,21 @@ def test_met_needs_both_metrics_above_copy_last_and_nine_tenths_found(ttq):
     line = ttq.format_row({**old_row, "kept": 0.63})
     assert line.startswith("| sprites | 32 | 700 |") and "90%" in line and line.endswith("| yes |")
     assert line.count("|") == ttq.HEADER.count("|") and "| 90% | 63% | 4.8 / 3.9 |" in line
-    # rows written before the kept column existed still print
-    assert "| 90% | n/a | 4.8 / 3.9 |" in ttq.format_row(old_row)
+    # rows written before the kept and ctx KL columns existed still print
+    assert "| 90% | n/a | 4.8 / 3.9 | 0.43 | n/a | yes |" in ttq.format_row(old_row)
+    assert "| 0.43 | 0.012 | yes |" in ttq.format_row({**old_row, "ctx_kl": 0.0123})
+
+
+def test_last_train_value_reads_the_last_train_record(ttq, tmp_path):
+    import json
+    lines = [{"kind": "train", "step": 10, "loss_kl_context": 3.0},
+             {"kind": "val", "step": 10, "loss_kl_context": 9.0},
+             {"kind": "train", "step": 20, "loss_kl_context": 0.01}]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in lines)
+                                            + '\n{"kind": "tra')  # cut short by a crash
+    assert ttq.last_train_value(tmp_path, "loss_kl_context") == 0.01
+    assert ttq.last_train_value(tmp_path, "nope") is None
+    assert ttq.last_train_value(tmp_path / "missing", "loss_kl_context") is None
 
 
 def test_reconstruction_scores_are_those_of_the_predicted_frames(ttq, tmp_path):
