@@ -66,8 +66,9 @@ class HealthWatch:
             return [f"warning (step {step}): the latent actions have collapsed onto the latent "
                     f"policy (context KL {kl:.2g} nats per clip): they carry nothing about what "
                     "happened, so predictions conditioned on them show the average future. "
-                    "Start again with a lower loss.ctx_kl_scale (e.g. 0.1) or with "
-                    "train.context_kl_warmup set to the static stage's steps."]
+                    "Start again with a lower weight on that KL, e.g. "
+                    "--set loss.ctx_kl_scale=0.1 (docs/training.md, \"Latent actions that "
+                    "collapse\")."]
         if previous is not None:
             return [f"step {step}: the latent actions carry information again (context KL "
                     f"{kl:.2g} nats per clip)"]
