@@ -159,18 +159,11 @@ def last_train_value(run: Path, key: str):
     """`key` of the last "train" record in RUN/metrics.jsonl (None when absent): the context KL
     at the end of training says whether the latent actions still carry information
     (docs/training.md, "Latent actions that collapse")."""
-    value = None
-    path = Path(run) / "metrics.jsonl"
-    if not path.is_file():
-        return None
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:  # a line cut short by a crash
-            continue
-        if rec.get("kind") == "train" and key in rec:
-            value = rec[key]
-    return value
+    from lpwm.safety import read_jsonl  # skips a line cut short by a crash; no file -> no records
+
+    records, _problems = read_jsonl(Path(run) / "metrics.jsonl")
+    values = [r[key] for r in records if r.get("kind") == "train" and key in r]
+    return values[-1] if values else None
 
 
 def train_world(world: str, args, work: Path) -> list[dict]:
